@@ -1,0 +1,42 @@
+# Everything runs inside .venv, created and installed on first use.
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+CONFIG ?= configs/quick.yaml
+export MUJOCO_GL ?= egl
+
+.PHONY: fit test test-all lint format simulate benchmark tensorboard clean
+
+$(STAMP): setup.cfg pyproject.toml constraints.txt
+	test -x $(PY) || python3 -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -c constraints.txt torch==2.13.0
+	$(PY) -m pip install -q -c constraints.txt -e ".[dev]"
+	touch $(STAMP)
+
+fit: $(STAMP)  ## train with configs/quick.yaml (CONFIG=... to change)
+	$(PY) scripts/fit.py --config $(CONFIG)
+
+test: $(STAMP)  ## the default (fast) test suite
+	OMP_NUM_THREADS=1 $(PY) -m pytest -q
+
+test-all: $(STAMP)  ## every test, the slow ones included
+	OMP_NUM_THREADS=1 $(PY) -m pytest -q -m ""
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check . && $(VENV)/bin/ruff format --check .
+
+format: $(STAMP)
+	$(VENV)/bin/ruff format . && $(VENV)/bin/ruff check --fix .
+
+simulate: $(STAMP)  ## simulate the MuJoCo primitives and write a contact sheet + GIFs
+	$(PY) scripts/simulate.py --config $(CONFIG)
+
+benchmark: $(STAMP)
+	$(PY) scripts/benchmark.py --out benchmarks/results.json
+
+tensorboard: $(STAMP)
+	$(VENV)/bin/tensorboard --logdir runs
+
+clean:
+	rm -rf $(VENV) runs lightning_logs .pytest_cache

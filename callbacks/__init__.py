@@ -1,0 +1,1 @@
+"""Evaluation callbacks run each validation epoch."""

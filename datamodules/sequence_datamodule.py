@@ -1,0 +1,163 @@
+"""LightningDataModule over recorded visuo-proprioceptive `.npz` sequences."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from datamodules.sequences import SequenceData, load_sequences
+from pvmdnn.codec import SoftmaxCodec
+
+
+class SequenceDataset(Dataset):
+    """One item per sequence: ``vision`` (L, H, W), ``motor`` (L, D, S), ``joints`` (L, D),
+    ``idxd`` (), ``labels`` (L,) (-1 where unknown)."""
+
+    def __init__(self, data: SequenceData, codec: SoftmaxCodec) -> None:
+        self.data = data
+        self.vision = torch.from_numpy(np.ascontiguousarray(data.vision))
+        self.motor = torch.from_numpy(np.ascontiguousarray(data.motor))
+        joints = data.joints if data.joints is not None else codec.decode(data.motor)
+        self.joints = torch.as_tensor(np.asarray(joints), dtype=torch.float32)
+        self.idxd = torch.from_numpy(data.idxd)
+        labels = data.labels if data.labels is not None else np.full(data.vision.shape[:2], -1)
+        self.labels = torch.as_tensor(labels, dtype=torch.long)
+
+    def __len__(self) -> int:
+        return self.data.num_sequences
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        return {
+            "vision": self.vision[i],
+            "motor": self.motor[i],
+            "joints": self.joints[i],
+            "idxd": self.idxd[i],
+            "labels": self.labels[i],
+        }
+
+
+class SequenceDataModule(L.LightningDataModule):
+    """Loads train / val / test `.npz` files in the layout of :mod:`datamodules.sequences`.
+
+    All training sequences form one batch by default, as in the paper (16 at once).
+    Sizes the model needs (``image_size``, ``num_joints``, ``softmax_units``,
+    ``num_sequences``, ``codec_kwargs``) are read from the training file and linked
+    into the model by ``scripts/fit.py``.
+
+    Args:
+        train_path: Training sequences (one learned initial state each).
+        val_path: Validation sequences; defaults to the training file (generation checks).
+        test_path: ERS test sequences (optional; ``trainer.test`` needs it).
+        batch_size: Sequences per batch; ``None`` puts all of them in one batch.
+        codec_low: Lowest softmax reference angle (degrees).
+        codec_high: Highest softmax reference angle (degrees).
+        codec_width: Softmax Gaussian width (degrees); ``None``: the reference spacing.
+        num_workers: DataLoader workers.
+    """
+
+    def __init__(
+        self,
+        train_path: str | None = None,
+        val_path: str | None = None,
+        test_path: str | None = None,
+        batch_size: int | None = None,
+        codec_low: float = 0.0,
+        codec_high: float = 120.0,
+        codec_width: float | None = None,
+        num_workers: int = 0,
+    ) -> None:
+        super().__init__()
+        if batch_size is not None and batch_size < 1:
+            raise ValueError(f"data.batch_size must be >= 1 or null (all sequences), got {batch_size}")
+        self.train_path = train_path
+        self.val_path = val_path
+        self.test_path = test_path
+        self.batch_size = batch_size
+        self.codec = SoftmaxCodec(codec_low, codec_high, 10, codec_width)  # units fixed on load
+        self._codec_args = (codec_low, codec_high, codec_width)
+        self.num_workers = num_workers
+        self._train: SequenceData | None = None
+        self._val: SequenceData | None = None
+        self._test: SequenceData | None = None
+
+    # ----------------------------------------------------------------- sizes
+    def _paths(self) -> None:
+        """Hook for subclasses that decide the file paths (e.g. simulate then cache)."""
+
+    @property
+    def train_data(self) -> SequenceData:
+        if self._train is None:
+            self._paths()
+            if self.train_path is None:
+                raise ValueError("data.train_path is not set: give the training .npz file")
+            self._train = load_sequences(self.train_path)
+            low, high, width = self._codec_args
+            self.codec = SoftmaxCodec(low, high, self._train.softmax_units, width)
+        return self._train
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        return self.train_data.image_size
+
+    @property
+    def num_joints(self) -> int:
+        return self.train_data.num_joints
+
+    @property
+    def softmax_units(self) -> int:
+        return self.train_data.softmax_units
+
+    @property
+    def num_sequences(self) -> int:
+        return int(self.train_data.idxd.max()) + 1
+
+    @property
+    def codec_kwargs(self) -> dict[str, Any]:
+        _ = self.train_data
+        return {"low": self.codec.low, "high": self.codec.high, "units": self.codec.units,
+                "width": self.codec.width}
+
+    @property
+    def sequence_info(self) -> dict[str, list[str]]:
+        """Names and gesture types of the training sequences (for plots and recognition)."""
+        d = self.train_data
+        names = d.names or [f"seq{i}" for i in range(d.num_sequences)]
+        return {"names": names, "gesture": d.gesture or ["?"] * d.num_sequences}
+
+    # ----------------------------------------------------------------- loaders
+    def _load_like_train(self, path: str | Path) -> SequenceData:
+        t = self.train_data
+        return load_sequences(path, image_size=t.image_size, num_joints=t.num_joints,
+                              softmax_units=t.softmax_units)
+
+    def setup(self, stage: str | None = None) -> None:
+        _ = self.train_data
+        if stage in (None, "fit", "validate"):
+            self._val = self._load_like_train(self.val_path) if self.val_path else self._train
+        if stage in (None, "test"):
+            if self.test_path is None:
+                raise ValueError("data.test_path is not set: trainer.test needs ERS test sequences")
+            self._test = self._load_like_train(self.test_path)
+
+    def _loader(self, data: SequenceData, shuffle: bool) -> DataLoader:
+        ds = SequenceDataset(data, self.codec)
+        bs = self.batch_size or len(ds)
+        return DataLoader(ds, batch_size=bs, shuffle=shuffle, num_workers=self.num_workers)
+
+    def train_dataloader(self) -> DataLoader:
+        return self._loader(self.train_data, shuffle=self.batch_size is not None)
+
+    def val_dataloader(self) -> DataLoader:
+        if self._val is None:
+            self.setup("validate")
+        return self._loader(self._val, shuffle=False)
+
+    def test_dataloader(self) -> DataLoader:
+        if self._test is None:
+            self.setup("test")
+        return self._loader(self._test, shuffle=False)

@@ -1,0 +1,159 @@
+"""LightningModule: closed-loop BPTT training of P-VMDNN with E = E_V + E_P.
+
+Only training logic lives here; the equations are in :mod:`pvmdnn.network`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import lightning as L
+import torch
+from lightning.pytorch.cli import OptimizerCallable
+from torch import Tensor
+
+from pvmdnn.codec import SoftmaxCodec
+from pvmdnn.config import ProprioceptivePathwayConfig, VisualPathwayConfig
+from pvmdnn.network import PVMDNN, Rollout, prediction_errors
+
+
+class NonFiniteLossError(FloatingPointError):
+    """The loss or a gradient became NaN or inf."""
+
+
+class PVMDNNModule(L.LightningModule):
+    """Trains P-VMDNN in the closed-loop manner of Section II.E.
+
+    At each step the network's predictions (V_O^t, P_O^t) are its inputs at t+1; the
+    first inputs are the sequence's frame 0 and proprioception 0. The targets are the
+    one-step-ahead frames v̄^{t+1}, ȳ^{t+1}. Per sequence
+
+        E = E_V + E_P,  E_V = Σ_t Σ_i (v̄_i^t - v_i^t)^2,  E_P = Σ_t Σ_i ȳ_i^t log(ȳ_i^t / y_i^t),
+
+    and the loss is the mean of E over the sequences of the batch; gradients flow through
+    the whole sequence (BPTT) into kernels, weights, biases and the sequence's learned
+    initial states u^0.
+
+    Args:
+        image_size: (H, W) of the frames (linked from the data).
+        num_joints: Joints D (linked from the data).
+        softmax_units: Softmax units S per joint (linked from the data).
+        num_sequences: Training sequences, one u^0 each (linked from the data).
+        codec: Keyword arguments of :class:`~pvmdnn.codec.SoftmaxCodec` (linked from the data),
+            used to decode predicted softmax codes to angles.
+        visual: Visual pathway sizes (Table 1 by default).
+        proprio: Proprioceptive pathway sizes (Table 1 by default).
+        impl: ``"fast"`` or ``"reference"`` implementation of the equations.
+        optimizer: Optimizer factory over the parameters (YAML ``class_path``/``init_args``);
+            the paper: Adam, lr 0.001.
+        image_log_every_n_epochs: Period of the target-vs-predicted image grid and joint figure.
+    """
+
+    def __init__(
+        self,
+        image_size: tuple[int, int] = (48, 64),
+        num_joints: int = 2,
+        softmax_units: int = 10,
+        num_sequences: int = 16,
+        codec: dict[str, Any] | None = None,
+        visual: VisualPathwayConfig | None = None,
+        proprio: ProprioceptivePathwayConfig | None = None,
+        impl: str = "reference",
+        optimizer: OptimizerCallable = torch.optim.Adam,
+        image_log_every_n_epochs: int = 50,
+    ) -> None:
+        super().__init__()
+        if image_log_every_n_epochs < 1:
+            raise ValueError(f"model.image_log_every_n_epochs must be >= 1, got {image_log_every_n_epochs}")
+        self.save_hyperparameters(ignore=["optimizer"])
+        self.network = PVMDNN(image_size, num_joints, softmax_units, num_sequences, visual, proprio, impl)
+        codec = dict(codec or {})
+        codec.setdefault("units", softmax_units)
+        self.codec = SoftmaxCodec(**codec)
+        if self.codec.units != softmax_units:
+            raise ValueError(f"model.codec has {self.codec.units} units but softmax_units={softmax_units}")
+        self.optimizer_factory = optimizer
+        self.image_log_every_n_epochs = image_log_every_n_epochs
+
+    # ------------------------------------------------------------------ closed-loop pass
+    def closed_loop(self, batch: dict[str, Tensor], record: tuple[str, ...] | str = ()) -> Rollout:
+        """Closed-loop rollout of a batch from its learned initial states (the training pass).
+
+        ``batch["vision"]`` (B, L, H, W), ``batch["motor"]`` (B, L, D, S), ``batch["idxd"]`` (B,);
+        returns predictions for frames 1..L-1, (B, L-1, ...).
+        """
+        self._check_batch(batch)
+        u0 = self.network.learned_initial_internal(batch["idxd"])
+        steps = batch["vision"].shape[1] - 1
+        return self.network.rollout(u0, steps, "closed", batch["vision"], batch["motor"], record)
+
+    def _check_batch(self, batch: dict[str, Tensor]) -> None:
+        v, m, idx = batch["vision"], batch["motor"], batch["idxd"]
+        if v.dim() != 4 or tuple(v.shape[2:]) != self.network.image_size:
+            raise ValueError(f"batch 'vision' must be (B, L, {self.network.image_size[0]}, "
+                             f"{self.network.image_size[1]}), got {tuple(v.shape)}")
+        want = (self.network.num_joints, self.network.softmax_units)
+        if m.dim() != 4 or tuple(m.shape[2:]) != want:
+            raise ValueError(f"batch 'motor' must be (B, L, {want[0]}, {want[1]}), got {tuple(m.shape)}")
+        if int(idx.max()) >= self.network.num_sequences:
+            raise ValueError(f"batch 'idxd' holds sequence index {int(idx.max())} but the model has "
+                             f"{self.network.num_sequences} learned initial states")
+
+    def losses(self, batch: dict[str, Tensor]) -> tuple[Rollout, Tensor, Tensor]:
+        """(rollout, mean E_V, mean E_P) of a batch in closed loop."""
+        rollout = self.closed_loop(batch)
+        e_v, e_p = prediction_errors(rollout, batch["vision"][:, 1:], batch["motor"][:, 1:])
+        return rollout, e_v.mean(), e_p.mean()
+
+    def _check_finite(self, stage: str, **terms: Tensor) -> None:
+        for name, value in terms.items():
+            if not torch.isfinite(value).all():
+                raise NonFiniteLossError(
+                    f"{stage}: {name} became {value.item()} at epoch {self.current_epoch}, global step "
+                    f"{self.global_step}; stopping (the last good checkpoint is kept). Try a lower "
+                    "learning rate or gradient clipping (trainer.gradient_clip_val)."
+                )
+
+    # ------------------------------------------------------------------ Lightning hooks
+    def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
+        rollout, e_v, e_p = self.losses(batch)
+        self._check_finite("train", E_V=e_v, E_P=e_p)
+        loss = e_v + e_p
+        bs = batch["vision"].shape[0]
+        self.log("train/loss", loss, prog_bar=True, batch_size=bs)
+        self.log("train/E_V", e_v, batch_size=bs)
+        self.log("train/E_P", e_p, batch_size=bs)
+        if batch_idx == 0 and self.current_epoch % self.image_log_every_n_epochs == 0:
+            self._log_pictures("train", batch, rollout)
+        return loss
+
+    def validation_step(self, batch: dict[str, Tensor], batch_idx: int) -> None:
+        _, e_v, e_p = self.losses(batch)
+        bs = batch["vision"].shape[0]
+        self.log("val/loss", e_v + e_p, prog_bar=True, batch_size=bs, sync_dist=True)
+        self.log("val/E_V", e_v, batch_size=bs, sync_dist=True)
+        self.log("val/E_P", e_p, batch_size=bs, sync_dist=True)
+
+    def on_before_optimizer_step(self, optimizer: torch.optim.Optimizer) -> None:
+        for name, p in self.named_parameters():
+            if p.grad is not None and not torch.isfinite(p.grad).all():
+                raise NonFiniteLossError(
+                    f"train: gradient of {name} is not finite at epoch {self.current_epoch}, global step "
+                    f"{self.global_step}; stopping (the last good checkpoint is kept)."
+                )
+
+    def configure_optimizers(self) -> torch.optim.Optimizer:
+        return self.optimizer_factory(self.parameters())
+
+    # ------------------------------------------------------------------ pictures
+    def _log_pictures(self, stage: str, batch: dict[str, Tensor], rollout: Rollout, n: int = 4) -> None:
+        writer = getattr(self.logger, "experiment", None) if self.logger is not None else None
+        if writer is None or not hasattr(writer, "add_image") or self.trainer.sanity_checking:
+            return
+        from pvmdnn.plotting import frame_grid, joint_figure
+
+        target = batch["vision"][:n, 1:]
+        writer.add_image(f"{stage}/frames_target_vs_predicted", frame_grid(target, rollout.vision[:n]),
+                         self.global_step)
+        fig = joint_figure(batch["joints"][:n, 1:], self.codec.decode(rollout.motor[:n]))
+        writer.add_figure(f"{stage}/joints_target_vs_predicted", fig, self.global_step)

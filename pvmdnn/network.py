@@ -1,0 +1,451 @@
+"""P-VMDNN: the visual pathway (P-MSTRNN variant), the proprioceptive pathway (MTRNN),
+their lateral coupling at the slow layers, and rollouts in explicit modes.
+
+Plain PyTorch; no Lightning import. Symbols follow Hwang et al. (2017):
+
+Visual pathway, Eq. (1)-(2), with * a convolution (transposed for top-down and lateral):
+
+    u_i^t = (1 - 1/τ_i) u_i^{t-1} + 1/τ_i ( Σ_j k_ij * v_j^{t-1} [+ Σ_{k∈P_S} k_ik * y_k^{t-1}] + b_i )   i ∈ V_S
+    u_i^t = (1 - 1/τ_i) u_i^{t-1} + 1/τ_i ( Σ_{j∈V_F,V_M,V_S} k_ij * v_j^{t-1} + b_i )                     i ∈ V_M
+    u_i^t = (1 - 1/τ_i) u_i^{t-1} + 1/τ_i ( Σ_{j∈V_F,V_M} k_ij * v_j^{t-1} + Σ_{k∈V_I} k_ik * V_k^t + b_i ) i ∈ V_F
+    u_i^t = Σ_{j∈V_F} k_ij * v_j^t + b_i                                                                 i ∈ V_O (τ=1)
+    v_i^t = tanh(u_i^t) for V_O,  1.7159 tanh(2/3 u_i^t) otherwise
+
+Proprioceptive pathway, Eq. (3)-(4):
+
+    u_i^t = (1 - 1/τ_i) u_i^{t-1} + 1/τ_i ( Σ_{j∈P_M,P_S} w_ij y_j^{t-1} + Σ_{k∈V_S} k_ik * v_k^t + b_i )   i ∈ P_S
+    u_i^t = (1 - 1/τ_i) u_i^{t-1} + 1/τ_i ( Σ_{j∈P_F,P_M,P_S} w_ij y_j^{t-1} + b_i )                       i ∈ P_M
+    u_i^t = (1 - 1/τ_i) u_i^{t-1} + 1/τ_i ( Σ_{j∈P_F,P_M} w_ij y_j^{t-1} + Σ_{k∈P_I} w_ik P_k^t + b_i )    i ∈ P_F
+    u_i^t = Σ_{j∈P_F} w_ij y_j^t + b_i                                                                   i ∈ P_O (τ=1)
+    y_i^t = softmax of u over each joint's group for P_O,  1.7159 tanh(2/3 u_i^t) otherwise
+
+Mind the time indices of the lateral coupling: V_S at t reads P_S at t-1, while P_S at t
+reads V_S at t (so the visual pathway is stepped first). The initial activations of the
+context layers are tanh(u^0) (the paper: "a typical hyperbolic tangent was used for ...
+the initial states").
+
+Layer keys: ``VF, VM, VS`` (visual, maps (C, H, W)) and ``PF, PM, PS`` (proprioceptive, (N,)).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from pvmdnn.config import ProprioceptivePathwayConfig, VisualPathwayConfig
+
+VISUAL_LAYERS = ("VF", "VM", "VS")
+PROPRIO_LAYERS = ("PF", "PM", "PS")
+LAYERS = VISUAL_LAYERS + PROPRIO_LAYERS
+SLOW_LAYERS = ("VS", "PS")
+
+Mode = Literal["closed", "open", "vision_external", "motor_external"]
+MODES: tuple[str, ...] = ("closed", "open", "vision_external", "motor_external")
+
+
+def context_activation(u: Tensor) -> Tensor:
+    """LeCun's recommended tanh, Eq. (2)/(4): v = 1.7159 tanh(2u/3)."""
+    return 1.7159 * torch.tanh(u * (2.0 / 3.0))
+
+
+@dataclass
+class State:
+    """Internal states u and activations v (y) of every context layer at one time step."""
+
+    u: dict[str, Tensor]
+    v: dict[str, Tensor]
+
+    @classmethod
+    def from_internal(cls, u: dict[str, Tensor]) -> State:
+        """Initial state from u^0: activations are tanh(u^0), as in the paper."""
+        return cls(dict(u), {k: torch.tanh(x) for k, x in u.items()})
+
+    @property
+    def batch_size(self) -> int:
+        return next(iter(self.u.values())).shape[0]
+
+    def detach(self) -> State:
+        return State({k: x.detach() for k, x in self.u.items()}, {k: x.detach() for k, x in self.v.items()})
+
+
+@dataclass
+class Rollout:
+    """What a rollout returns.
+
+    Attributes:
+        vision: V_O^t predictions, (B, T, H, W) in (-1, 1); step t predicts frame t+1.
+        motor: P_O^t softmax predictions, (B, T, D, S).
+        motor_log: log P_O^t, (B, T, D, S) (numerically safe for the KL loss).
+        activations: recorded layer -> v over time, (B, T, *layer_shape).
+        internal: recorded layer -> u over time, (B, T, *layer_shape).
+        final: the state after the last step (to continue the rollout).
+    """
+
+    vision: Tensor
+    motor: Tensor
+    motor_log: Tensor
+    activations: dict[str, Tensor] = field(default_factory=dict)
+    internal: dict[str, Tensor] = field(default_factory=dict)
+    final: State | None = None
+
+
+def _leak(u: Tensor, drive: Tensor, tau: float) -> Tensor:
+    """Leaky integrator: u^t = (1 - 1/τ) u^{t-1} + (1/τ) drive."""
+    return (1.0 - 1.0 / tau) * u + drive / tau
+
+
+def _uniform(shape: tuple[int, ...], fan_in: int) -> nn.Parameter:
+    bound = 1.0 / math.sqrt(fan_in)
+    return nn.Parameter(torch.empty(shape).uniform_(-bound, bound))
+
+
+class VisualPathway(nn.Module):
+    """V_I → V_F → V_M → V_S feature maps with top-down transposed convolutions and V_O.
+
+    Kernels are stored as raw tensors so that every implementation of the equations
+    (the one-op-per-term reference below, fused fast paths) shares one set of weights:
+
+    ``k_in`` V_I→V_F (C_F, 1, k0, k0); ``k_fm`` V_F→V_M (C_M, C_F, k1, k1);
+    ``k_ms`` V_M→V_S (C_S, C_M, k2, k2); ``k_mf`` V_M→V_F transposed (C_M, C_F, k1, k1);
+    ``k_sm`` V_S→V_M transposed (C_S, C_M, k2, k2); ``k_out`` V_F→V_O transposed (C_F, 1, k0, k0);
+    ``k_rec_*`` recurrent (C, C, r, r); one bias per feature map ``b_*``.
+    """
+
+    def __init__(self, image_size: tuple[int, int], config: VisualPathwayConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.image_size = (int(image_size[0]), int(image_size[1]))
+        c_f, c_m, c_s = config.channels
+        k0, k1, k2 = config.kernels
+        s0, s1, s2 = config.strides
+        r = config.recurrent_kernel
+        sizes = [self.image_size]
+        pads = []
+        for k, s in zip(config.kernels, config.strides, strict=True):
+            h, w = sizes[-1]
+            if h < k or w < k:
+                raise ValueError(f"visual pathway: a {k}x{k} kernel does not fit maps of {h}x{w} "
+                                 f"(image_size={self.image_size}, kernels={config.kernels})")
+            sizes.append(((h - k) // s + 1, (w - k) // s + 1))
+            pads.append(((h - k) % s, (w - k) % s))  # output_padding of the transposed twin
+        self.map_sizes = {"VI": sizes[0], "VF": sizes[1], "VM": sizes[2], "VS": sizes[3]}
+        self.output_padding = {"out": pads[0], "mf": pads[1], "sm": pads[2]}
+        self.channels = {"VF": c_f, "VM": c_m, "VS": c_s}
+        self.tau = dict(zip(VISUAL_LAYERS, config.tau, strict=True))
+        self.strides = (s0, s1, s2)
+        # TF 'SAME' padding for the recurrent kernel: (left, right, top, bottom).
+        self.rec_pad = ((r - 1) // 2, r // 2, (r - 1) // 2, r // 2)
+
+        self.k_in = _uniform((c_f, 1, k0, k0), k0 * k0)
+        self.k_fm = _uniform((c_m, c_f, k1, k1), c_f * k1 * k1)
+        self.k_ms = _uniform((c_s, c_m, k2, k2), c_m * k2 * k2)
+        self.k_mf = _uniform((c_m, c_f, k1, k1), c_m * k1 * k1)
+        self.k_sm = _uniform((c_s, c_m, k2, k2), c_s * k2 * k2)
+        self.k_out = _uniform((c_f, 1, k0, k0), c_f * k0 * k0)
+        self.k_rec_f = _uniform((c_f, c_f, r, r), c_f * r * r)
+        self.k_rec_m = _uniform((c_m, c_m, r, r), c_m * r * r)
+        self.k_rec_s = _uniform((c_s, c_s, r, r), c_s * r * r)
+        self.b_f = nn.Parameter(torch.zeros(c_f))
+        self.b_m = nn.Parameter(torch.zeros(c_m))
+        self.b_s = nn.Parameter(torch.zeros(c_s))
+        self.b_out = nn.Parameter(torch.zeros(1))
+
+    def layer_shape(self, layer: str) -> tuple[int, int, int]:
+        return (self.channels[layer], *self.map_sizes[layer])
+
+    def recurrent(self, v: Tensor, k: Tensor) -> Tensor:
+        """'Same' convolution within a layer (asymmetric pad for even kernels)."""
+        return F.conv2d(F.pad(v, self.rec_pad), k)
+
+    def step(
+        self, u: dict[str, Tensor], v: dict[str, Tensor], vision_in: Tensor, lateral: Tensor
+    ) -> tuple[dict[str, Tensor], dict[str, Tensor], Tensor]:
+        """One step of Eq. (1)-(2), one op per term.
+
+        Args:
+            u: Internal states at t-1, layer -> (B, C, H, W).
+            v: Activations at t-1.
+            vision_in: V^t, (B, H, W).
+            lateral: Σ_{k∈P_S} k_ik * y_k^{t-1}, already mapped onto V_S, (B, C_S, H_S, W_S).
+
+        Returns:
+            (u^t, v^t, V_O^t) with V_O^t of shape (B, H, W).
+        """
+        s0, s1, s2 = self.strides
+        op = self.output_padding
+        x = vision_in.unsqueeze(1)  # (B, 1, H, W)
+        bias = {"VF": self.b_f, "VM": self.b_m, "VS": self.b_s}
+        drive = {
+            "VF": self.recurrent(v["VF"], self.k_rec_f)
+            + F.conv_transpose2d(v["VM"], self.k_mf, stride=s1, output_padding=op["mf"])
+            + F.conv2d(x, self.k_in, stride=s0),
+            "VM": self.recurrent(v["VM"], self.k_rec_m)
+            + F.conv2d(v["VF"], self.k_fm, stride=s1)
+            + F.conv_transpose2d(v["VS"], self.k_sm, stride=s2, output_padding=op["sm"]),
+            "VS": self.recurrent(v["VS"], self.k_rec_s) + F.conv2d(v["VM"], self.k_ms, stride=s2) + lateral,
+        }
+        u_new = {k: _leak(u[k], drive[k] + bias[k].view(1, -1, 1, 1), self.tau[k]) for k in VISUAL_LAYERS}
+        v_new = {k: context_activation(x) for k, x in u_new.items()}
+        u_out = F.conv_transpose2d(v_new["VF"], self.k_out, stride=s0, output_padding=op["out"]) + self.b_out
+        return u_new, v_new, torch.tanh(u_out).squeeze(1)  # (B, H, W)
+
+
+class ProprioceptivePathway(nn.Module):
+    """P_I → P_F → P_M → P_S leaky-integrator neurons (MTRNN) and the softmax output P_O.
+
+    Weights (out, in): ``w_in`` P_I→P_F, ``w_ff``/``w_mm``/``w_ss`` recurrent,
+    ``w_mf`` P_M→P_F and ``w_sm`` P_S→P_M top-down, ``w_fm`` P_F→P_M and
+    ``w_ms`` P_M→P_S bottom-up, ``w_out`` P_F→P_O; biases ``b_*``.
+    """
+
+    def __init__(self, num_joints: int, softmax_units: int, config: ProprioceptivePathwayConfig) -> None:
+        super().__init__()
+        if num_joints < 1 or softmax_units < 2:
+            raise ValueError(f"need num_joints >= 1 and softmax_units >= 2, got {num_joints}, {softmax_units}")
+        self.config = config
+        self.num_joints = int(num_joints)
+        self.softmax_units = int(softmax_units)
+        n_in = self.num_joints * self.softmax_units
+        n_f, n_m, n_s = config.units
+        self.units = {"PF": n_f, "PM": n_m, "PS": n_s}
+        self.tau = dict(zip(PROPRIO_LAYERS, config.tau, strict=True))
+        self.w_in = _uniform((n_f, n_in), n_in)
+        self.w_ff = _uniform((n_f, n_f), n_f)
+        self.w_mf = _uniform((n_f, n_m), n_m)
+        self.w_fm = _uniform((n_m, n_f), n_f)
+        self.w_mm = _uniform((n_m, n_m), n_m)
+        self.w_sm = _uniform((n_m, n_s), n_s)
+        self.w_ms = _uniform((n_s, n_m), n_m)
+        self.w_ss = _uniform((n_s, n_s), n_s)
+        self.w_out = _uniform((n_in, n_f), n_f)
+        self.b_f = nn.Parameter(torch.zeros(n_f))
+        self.b_m = nn.Parameter(torch.zeros(n_m))
+        self.b_s = nn.Parameter(torch.zeros(n_s))
+        self.b_out = nn.Parameter(torch.zeros(n_in))
+
+    def layer_shape(self, layer: str) -> tuple[int]:
+        return (self.units[layer],)
+
+    def step(
+        self, u: dict[str, Tensor], y: dict[str, Tensor], motor_in: Tensor, lateral: Tensor
+    ) -> tuple[dict[str, Tensor], dict[str, Tensor], Tensor]:
+        """One step of Eq. (3)-(4), one op per term.
+
+        Args:
+            u: Internal states at t-1, layer -> (B, N).
+            y: Activations at t-1.
+            motor_in: P^t, (B, D, S) softmax codes.
+            lateral: Σ_{k∈V_S} k_ik * v_k^t mapped onto P_S, (B, N_S).
+
+        Returns:
+            (u^t, y^t, log P_O^t) with log P_O^t of shape (B, D, S).
+        """
+        p = motor_in.flatten(1)  # (B, D*S)
+        drive = {
+            "PF": y["PF"] @ self.w_ff.T + y["PM"] @ self.w_mf.T + p @ self.w_in.T + self.b_f,
+            "PM": y["PM"] @ self.w_mm.T + y["PF"] @ self.w_fm.T + y["PS"] @ self.w_sm.T + self.b_m,
+            "PS": y["PS"] @ self.w_ss.T + y["PM"] @ self.w_ms.T + lateral + self.b_s,
+        }
+        u_new = {k: _leak(u[k], drive[k], self.tau[k]) for k in PROPRIO_LAYERS}
+        y_new = {k: context_activation(x) for k, x in u_new.items()}
+        u_out = y_new["PF"] @ self.w_out.T + self.b_out  # (B, D*S)
+        u_out = u_out.view(-1, self.num_joints, self.softmax_units)  # (B, D, S)
+        return u_new, y_new, torch.log_softmax(u_out, dim=-1)
+
+
+class PVMDNN(nn.Module):
+    """The two pathways, the lateral kernels between V_S and P_S, and learned initial states.
+
+    Args:
+        image_size: (H, W) of V_I / V_O. Paper: (48, 64).
+        num_joints: D joints in P_I / P_O. Paper: 2.
+        softmax_units: S softmax units per joint. Paper: 10.
+        num_sequences: Training sequences, one learned u^0 each. Paper: 16.
+        visual: Visual pathway sizes (Table 1 by default).
+        proprio: Proprioceptive pathway sizes (Table 1 by default).
+        impl: Which implementation of the equations runs rollouts: ``"reference"`` (one
+            op per term, :meth:`step`) or ``"fast"`` (:mod:`pvmdnn.fast`, same weights).
+    """
+
+    IMPLS = ("reference", "fast")
+
+    def __init__(
+        self,
+        image_size: tuple[int, int] = (48, 64),
+        num_joints: int = 2,
+        softmax_units: int = 10,
+        num_sequences: int = 16,
+        visual: VisualPathwayConfig | None = None,
+        proprio: ProprioceptivePathwayConfig | None = None,
+        impl: str = "reference",
+    ) -> None:
+        super().__init__()
+        if impl not in self.IMPLS:
+            raise ValueError(f"impl must be one of {self.IMPLS}, got {impl!r}")
+        self.impl = impl
+        if num_sequences < 1:
+            raise ValueError(f"num_sequences must be >= 1, got {num_sequences}")
+        self.visual = VisualPathway(image_size, visual or VisualPathwayConfig())
+        self.proprio = ProprioceptivePathway(num_joints, softmax_units, proprio or ProprioceptivePathwayConfig())
+        c_s, h_s, w_s = self.visual.layer_shape("VS")
+        n_s = self.proprio.units["PS"]
+        # Lateral kernels of the size of V_S (Table 1: 13x9): P_S(t-1) -> V_S is a transposed
+        # convolution of the 1x1 'map' P_S; V_S(t) -> P_S a valid convolution over all of V_S.
+        self.k_p2v = _uniform((n_s, c_s, h_s, w_s), n_s)
+        self.k_v2p = _uniform((n_s, c_s, h_s, w_s), c_s * h_s * w_s)
+        self.num_sequences = int(num_sequences)
+        self.initial_states = nn.ParameterDict(
+            {k: nn.Parameter(torch.zeros(num_sequences, *self.layer_shape(k))) for k in LAYERS}
+        )
+
+    # ------------------------------------------------------------------ sizes and states
+    @property
+    def image_size(self) -> tuple[int, int]:
+        return self.visual.image_size
+
+    @property
+    def num_joints(self) -> int:
+        return self.proprio.num_joints
+
+    @property
+    def softmax_units(self) -> int:
+        return self.proprio.softmax_units
+
+    def layer_shape(self, layer: str) -> tuple[int, ...]:
+        return self.visual.layer_shape(layer) if layer in VISUAL_LAYERS else self.proprio.layer_shape(layer)
+
+    def weights(self) -> list[nn.Parameter]:
+        """Kernels, weights and biases (everything but the initial states)."""
+        return [p for n, p in self.named_parameters() if not n.startswith("initial_states.")]
+
+    def learned_initial_internal(self, index: Tensor) -> dict[str, Tensor]:
+        """u^0 of the training sequences ``index`` (B,), layer -> (B, *shape)."""
+        return {k: p[index] for k, p in self.initial_states.items()}
+
+    def neutral_initial_internal(self, batch_size: int) -> dict[str, Tensor]:
+        """Neutral u^0 = 0 for ``batch_size`` sequences."""
+        ref = self.visual.b_f
+        return {k: ref.new_zeros(batch_size, *self.layer_shape(k)) for k in LAYERS}
+
+    # ------------------------------------------------------------------ dynamics
+    def step(self, state: State, vision_in: Tensor, motor_in: Tensor) -> tuple[State, Tensor, Tensor]:
+        """One time step of Eq. (1)-(4).
+
+        Args:
+            state: u^{t-1}, v^{t-1} of every layer.
+            vision_in: V^t, (B, H, W).
+            motor_in: P^t, (B, D, S).
+
+        Returns:
+            (state^t, V_O^t (B, H, W), log P_O^t (B, D, S)).
+        """
+        c_s, h_s, w_s = self.visual.layer_shape("VS")
+        y_ps = state.v["PS"]  # (B, N_S) at t-1
+        lat_v = F.conv_transpose2d(y_ps.view(-1, y_ps.shape[1], 1, 1), self.k_p2v)  # (B, C_S, H_S, W_S)
+        u_v, v_v, vision_out = self.visual.step(state.u, state.v, vision_in, lat_v)
+        lat_p = F.conv2d(v_v["VS"], self.k_v2p).flatten(1)  # (B, N_S) from V_S at t
+        u_p, y_p, motor_log = self.proprio.step(state.u, state.v, motor_in, lat_p)
+        return State({**u_v, **u_p}, {**v_v, **y_p}), vision_out, motor_log
+
+    def rollout(
+        self,
+        initial: State | dict[str, Tensor],
+        steps: int,
+        mode: Mode,
+        vision: Tensor,
+        motor: Tensor,
+        record: tuple[str, ...] | str = (),
+    ) -> Rollout:
+        """Roll the network forward ``steps`` steps.
+
+        Inputs at step t are, per modality, the external signal ``vision[:, t]`` /
+        ``motor[:, t]`` if that modality is external in ``mode`` (and always at t=0),
+        otherwise the network's own prediction from step t-1:
+
+        - ``closed``: both predictions fed back (mental simulation; training).
+        - ``open``: both inputs external (sensory entrainment).
+        - ``vision_external``: vision external, proprioception fed back (visual entrainment).
+        - ``motor_external``: proprioception external, vision fed back (proprioceptive entrainment).
+
+        Args:
+            initial: A :class:`State`, or internal states u^0 (layer -> (B, *shape)), whose
+                activations are then tanh(u^0).
+            steps: Number of steps T.
+            mode: One of :data:`MODES`.
+            vision: External frames (B, T_ext, H, W); closed loop uses only ``[:, 0]``.
+            motor: External softmax codes (B, T_ext, D, S).
+            record: Layers whose u and v to return over time (``"all"`` for every layer).
+
+        Returns:
+            A :class:`Rollout`.
+        """
+        if mode not in MODES:
+            raise ValueError(f"unknown rollout mode {mode!r}; expected one of {MODES}")
+        vision_ext = mode in ("open", "vision_external")
+        motor_ext = mode in ("open", "motor_external")
+        for name, x, ext in (("vision", vision, vision_ext), ("motor", motor, motor_ext)):
+            need = steps if ext else 1
+            if x.shape[1] < need:
+                raise ValueError(f"mode {mode!r} needs {need} external {name} steps, got {x.shape[1]}")
+        record = LAYERS if record == "all" else tuple(record)
+        state = initial if isinstance(initial, State) else State.from_internal(initial)
+        if self.impl == "fast":
+            from pvmdnn.fast import fast_rollout
+
+            return fast_rollout(self, state, steps, vision_ext, motor_ext, vision, motor, record)
+        v_in, m_in = vision[:, 0], motor[:, 0]
+        vis, mot_log = [], []
+        acts: dict[str, list[Tensor]] = {k: [] for k in record}
+        ints: dict[str, list[Tensor]] = {k: [] for k in record}
+        for t in range(steps):
+            if t > 0:
+                v_in = vision[:, t] if vision_ext else vis[-1]
+                m_in = motor[:, t] if motor_ext else mot_log[-1].exp()
+            state, v_out, m_log = self.step(state, v_in, m_in)
+            vis.append(v_out)
+            mot_log.append(m_log)
+            for k in record:
+                acts[k].append(state.v[k])
+                ints[k].append(state.u[k])
+        motor_log = torch.stack(mot_log, 1)  # (B, T, D, S)
+        return Rollout(
+            vision=torch.stack(vis, 1),  # (B, T, H, W)
+            motor=motor_log.exp(),
+            motor_log=motor_log,
+            activations={k: torch.stack(x, 1) for k, x in acts.items()},
+            internal={k: torch.stack(x, 1) for k, x in ints.items()},
+            final=state,
+        )
+
+    def imagine(self, initial: State | dict[str, Tensor], vision0: Tensor, motor0: Tensor, steps: int,
+                record: tuple[str, ...] | str = ()) -> Rollout:
+        """Closed-loop generation (mental simulation) from the first inputs (B, H, W), (B, D, S)."""
+        return self.rollout(initial, steps, "closed", vision0.unsqueeze(1), motor0.unsqueeze(1), record)
+
+    def observe(self, initial: State | dict[str, Tensor], vision: Tensor, motor: Tensor,
+                record: tuple[str, ...] | str = ()) -> Rollout:
+        """Open-loop generation (sensory entrainment) over all external steps."""
+        return self.rollout(initial, vision.shape[1], "open", vision, motor, record)
+
+
+def prediction_errors(rollout: Rollout, vision_target: Tensor, motor_target: Tensor) -> tuple[Tensor, Tensor]:
+    """Per-sequence E_V and E_P of Eq. (6)-(7).
+
+    E_V = Σ_t Σ_i (v̄_i^t - v_i^t)^2,  E_P = Σ_t Σ_i ȳ_i^t log(ȳ_i^t / y_i^t).
+
+    Args:
+        rollout: Predictions (B, T, H, W) and log-softmax (B, T, D, S).
+        vision_target: v̄, (B, T, H, W).
+        motor_target: ȳ, (B, T, D, S).
+
+    Returns:
+        (E_V, E_P), each of shape (B,).
+    """
+    e_v = (vision_target - rollout.vision).pow(2).flatten(1).sum(1)
+    e_p = (torch.xlogy(motor_target, motor_target) - motor_target * rollout.motor_log).flatten(1).sum(1)
+    return e_v, e_p
