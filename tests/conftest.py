@@ -1,0 +1,57 @@
+"""Shared fixtures: deterministic single-threaded torch, tiny networks and tiny data files."""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+import torch  # noqa: E402
+
+torch.set_num_threads(1)
+
+from pvmdnn.codec import SoftmaxCodec  # noqa: E402
+from pvmdnn.config import ProprioceptivePathwayConfig, VisualPathwayConfig  # noqa: E402
+from pvmdnn.network import PVMDNN  # noqa: E402
+
+TINY_VISUAL = VisualPathwayConfig(channels=(2, 2, 3), kernels=(3, 2, 3), strides=(1, 2, 1))
+TINY_PROPRIO = ProprioceptivePathwayConfig(units=(5, 4, 3))
+TINY_IMAGE = (11, 13)  # gives V_F 9x11, V_M 4x5 (output_padding 1), V_S 2x3
+
+
+def tiny_network(num_sequences: int = 3, seed: int = 0, impl: str = "reference") -> PVMDNN:
+    torch.manual_seed(seed)
+    net = PVMDNN(TINY_IMAGE, 2, 10, num_sequences, TINY_VISUAL, TINY_PROPRIO, impl=impl)
+    with torch.no_grad():  # non-zero biases and initial states so every term is exercised
+        for name, p in net.named_parameters():
+            if name.startswith("initial_states") or ".b_" in name:
+                p.normal_(0, 0.3)
+    return net
+
+
+def smooth_sequences(n: int, length: int, image_size: tuple[int, int], seed: int = 0):
+    """Smooth synthetic visuo-proprioceptive sequences: a blob moving with two joint angles."""
+    rng = np.random.default_rng(seed)
+    h, w = image_size
+    t = np.arange(length)
+    phase = rng.uniform(0, 2 * np.pi, size=(n, 2))
+    freq = rng.uniform(0.5, 1.5, size=(n, 2))
+    joints = 60 + 45 * np.sin(2 * np.pi * freq[:, None, :] * t[None, :, None] / length + phase[:, None, :])
+    yy, xx = np.mgrid[:h, :w]
+    cx = 1 + joints[..., 0] / 120 * (w - 3)
+    cy = 1 + joints[..., 1] / 120 * (h - 3)
+    blob = np.exp(-((xx - cx[..., None, None]) ** 2 + (yy - cy[..., None, None]) ** 2) / 4.0)
+    vision = (blob * 1.8 - 0.9).astype(np.float32)
+    motor = SoftmaxCodec().encode(joints)
+    return vision, motor, joints.astype(np.float32)
+
+
+@pytest.fixture
+def tiny_net() -> PVMDNN:
+    return tiny_network()
