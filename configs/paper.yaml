@@ -1,0 +1,46 @@
+# The paper's setting (Hwang et al. 2017): Table 1 sizes, Adam lr 0.001, 40,000 epochs,
+# all 16 primitives in one batch, ERS at W=30, 50 iterations, lr 0.1.
+seed_everything: 0
+trainer:
+  max_epochs: 40000
+  accelerator: auto
+  devices: 1
+  inference_mode: false          # ERS in trainer.test needs gradients
+  log_every_n_steps: 1
+  check_val_every_n_epoch: 500
+  logger:
+    class_path: lightning.pytorch.loggers.TensorBoardLogger
+    init_args:
+      save_dir: runs
+      name: paper
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        monitor: val/loss
+        mode: min
+        save_last: true
+        save_top_k: 1
+        filename: "best-{epoch}"
+model:
+  class_path: pvmdnn.lightning_module.PVMDNNModule
+  init_args:
+    visual:                      # Table 1, visual pathway
+      channels: [4, 8, 12]
+      tau: [2.0, 4.0, 8.0]
+      kernels: [5, 4, 5]
+      strides: [1, 2, 2]
+      recurrent_kernel: 2
+    proprio:                     # Table 1, proprioceptive pathway
+      units: [30, 20, 10]
+      tau: [2.0, 4.0, 8.0]
+    optimizer:
+      class_path: torch.optim.Adam
+      init_args:
+        lr: 0.001
+    image_log_every_n_epochs: 500
+data:
+  class_path: datamodules.PrimitivesDataModule
+  init_args:
+    data_dir: data
+    length: 80
+    seed: 0
