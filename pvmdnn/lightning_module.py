@@ -14,6 +14,8 @@ from torch import Tensor
 
 from pvmdnn.codec import SoftmaxCodec
 from pvmdnn.config import ProprioceptivePathwayConfig, VisualPathwayConfig
+from pvmdnn.ers import ERSConfig
+from pvmdnn.evaluation import CONDITIONS, RecognitionTarget, experiment2_scores, recognition_target
 from pvmdnn.network import PVMDNN, Rollout, prediction_errors
 
 
@@ -47,6 +49,10 @@ class PVMDNNModule(L.LightningModule):
         optimizer: Optimizer factory over the parameters (YAML ``class_path``/``init_args``);
             the paper: Adam, lr 0.001.
         image_log_every_n_epochs: Period of the target-vs-predicted image grid and joint figure.
+        ers: ERS settings of ``trainer.test`` (default: the paper's W=30, 50 iterations, lr 0.1).
+        test_conditions: Experiment 2 conditions that ``trainer.test`` scores (default all four:
+            ``ers_vision``, ``ers_motor``, ``entrain_vision``, ``entrain_motor``).
+        test_steps: ERS time steps per test sequence (default: the whole sequence).
     """
 
     def __init__(
@@ -61,6 +67,9 @@ class PVMDNNModule(L.LightningModule):
         impl: str = "reference",
         optimizer: OptimizerCallable = torch.optim.Adam,
         image_log_every_n_epochs: int = 50,
+        ers: ERSConfig | None = None,
+        test_conditions: list[str] | None = None,
+        test_steps: int | None = None,
     ) -> None:
         super().__init__()
         if image_log_every_n_epochs < 1:
@@ -74,6 +83,15 @@ class PVMDNNModule(L.LightningModule):
             raise ValueError(f"model.codec has {self.codec.units} units but softmax_units={softmax_units}")
         self.optimizer_factory = optimizer
         self.image_log_every_n_epochs = image_log_every_n_epochs
+        self.ers_config = ers or ERSConfig()
+        self.test_conditions = list(test_conditions or CONDITIONS)
+        unknown = [c for c in self.test_conditions if c not in CONDITIONS]
+        if unknown:
+            raise ValueError(f"model.test_conditions: unknown {unknown}; expected some of {list(CONDITIONS)}")
+        if test_steps is not None and test_steps < 1:
+            raise ValueError(f"model.test_steps must be >= 1 or null, got {test_steps}")
+        self.test_steps = test_steps
+        self._recognition: RecognitionTarget | None = None
 
     # ------------------------------------------------------------------ closed-loop pass
     def closed_loop(self, batch: dict[str, Tensor], record: tuple[str, ...] | str = ()) -> Rollout:
@@ -133,6 +151,30 @@ class PVMDNNModule(L.LightningModule):
         self.log("val/loss", e_v + e_p, prog_bar=True, batch_size=bs, sync_dist=True)
         self.log("val/E_V", e_v, batch_size=bs, sync_dist=True)
         self.log("val/E_P", e_p, batch_size=bs, sync_dist=True)
+
+    def on_test_start(self) -> None:
+        self._recognition = None
+        dm = getattr(self.trainer, "datamodule", None)
+        if dm is None or not hasattr(dm, "sequence_info"):
+            return  # no training sequences to recognise: recognition scores are NaN
+        with torch.inference_mode(False):
+            train = {k: v.clone().to(self.device) for k, v in next(iter(dm.train_dataloader())).items()}
+            self._recognition = recognition_target(self.network, train, dm.sequence_info["gesture"])
+
+    def test_step(self, batch: dict[str, Tensor], batch_idx: int) -> None:
+        """Experiment 2: ERS (visual / proprioceptive PE) and sensory entrainment on test sequences.
+
+        Logs ``test/<condition>/{vision_mse, joint_rmse_deg, recognition_acc, gesture_type_acc}``.
+        Runs with gradients even under Lightning's inference mode (inputs are cloned out of it).
+        """
+        with torch.inference_mode(False):
+            batch = {k: v.clone() for k, v in batch.items()}
+            scores, _ = experiment2_scores(self.network, self.codec, batch, self.ers_config, self._recognition,
+                                           self.test_conditions, self.test_steps)
+        bs = batch["vision"].shape[0]
+        for condition, metrics in scores.items():
+            for name, value in metrics.items():
+                self.log(f"test/{condition}/{name}", value, batch_size=bs, sync_dist=True)
 
     def on_before_optimizer_step(self, optimizer: torch.optim.Optimizer) -> None:
         for name, p in self.named_parameters():

@@ -1,0 +1,85 @@
+"""PCA of the slow layers' learned initial states, one point per primitive (the paper's Fig. 2c)."""
+
+from __future__ import annotations
+
+import lightning as L
+import numpy as np
+from matplotlib.figure import Figure
+
+from callbacks._common import check_period, due, figure_writers
+
+
+def initial_state_pca(states: np.ndarray, gestures: list[str]) -> dict:
+    """PCA (2 components) of (N, F) initial states; silhouette of the gesture types in PC space.
+
+    Returns ``points`` (N, 2), ``explained_variance`` (2,) ratios and ``silhouette`` (NaN when it is
+    undefined: fewer than 2 types, or a type per point).
+    """
+    from sklearn.decomposition import PCA
+    from sklearn.metrics import silhouette_score
+
+    n = states.shape[0]
+    k = min(2, n, states.shape[1])
+    pca = PCA(n_components=k)
+    points = pca.fit_transform(states)
+    if k < 2:
+        points = np.pad(points, ((0, 0), (0, 2 - k)))
+    ratio = np.pad(pca.explained_variance_ratio_, (0, 2 - k))
+    types = sorted(set(gestures))
+    sil = float("nan")
+    if 2 <= len(types) < n and np.ptp(points, axis=0).max() > 0:
+        sil = float(silhouette_score(points, [types.index(g) for g in gestures]))
+    return {"points": points, "explained_variance": ratio, "silhouette": sil}
+
+
+def pca_figure(result: dict, names: list[str], gestures: list[str], title: str) -> Figure:
+    fig = Figure(figsize=(4.5, 4))
+    ax = fig.subplots()
+    types = sorted(set(gestures))
+    pts = result["points"]
+    for i, g in enumerate(types):
+        sel = [j for j, x in enumerate(gestures) if x == g]
+        ax.scatter(pts[sel, 0], pts[sel, 1], color=f"C{i}", label=g)
+    for j, name in enumerate(names):
+        ax.annotate(name, pts[j], fontsize=6, xytext=(2, 2), textcoords="offset points")
+    ev = result["explained_variance"]
+    ax.set_xlabel(f"PC1 ({ev[0]:.0%})")
+    ax.set_ylabel(f"PC2 ({ev[1]:.0%})")
+    ax.set_title(f"{title}  silhouette {result['silhouette']:.2f}", fontsize=9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+class InitialStatePCA(L.Callback):
+    """scikit-learn PCA of the learned u^0 of V_S and of P_S, coloured by gesture type.
+
+    Logs ``val/pca/<layer>/explained_variance_pc1``, ``.../explained_variance_pc2`` and
+    ``.../silhouette`` (gesture types in the PC1-PC2 plane) as scalars, and a scatter figure with
+    primitive names to every logger that takes figures.
+
+    Args:
+        every_n_epochs: Run on every n-th validation epoch.
+        layers: Layers whose initial states are analysed.
+    """
+
+    def __init__(self, every_n_epochs: int = 1, layers: tuple[str, ...] = ("VS", "PS")) -> None:
+        self.every_n_epochs = check_period("InitialStatePCA", every_n_epochs)
+        self.layers = tuple(layers)
+
+    def on_validation_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if not due(trainer, self.every_n_epochs):
+            return
+        info = trainer.datamodule.sequence_info
+        n = len(info["names"])
+        for layer in self.layers:
+            states = pl_module.network.initial_states[layer].detach()[:n].flatten(1).cpu().double().numpy()
+            result = initial_state_pca(states, info["gesture"])
+            ev = result["explained_variance"]
+            pl_module.log(f"val/pca/{layer}/explained_variance_pc1", float(ev[0]))
+            pl_module.log(f"val/pca/{layer}/explained_variance_pc2", float(ev[1]))
+            pl_module.log(f"val/pca/{layer}/silhouette", result["silhouette"])
+            if trainer.is_global_zero:
+                for writer in figure_writers(trainer):
+                    fig = pca_figure(result, info["names"], info["gesture"], f"initial states of {layer}")
+                    writer.add_figure(f"val/pca/{layer}", fig, trainer.global_step)

@@ -1,0 +1,153 @@
+"""Scores of the paper's experiments, shared by ``trainer.test``, the callbacks and the scripts.
+
+Experiment 1 (closed-loop generation from learned intentions) and Experiment 2 (ERS vs.
+sensory entrainment, with cross-modal recall and intention recognition). Plain PyTorch.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from pvmdnn.codec import SoftmaxCodec
+from pvmdnn.ers import ErrorRegression, ERSConfig, ERSResult, entrain
+from pvmdnn.network import PVMDNN, Rollout
+from pvmdnn.recognition import Reference, build_reference, gesture_accuracy, nearest_labels, segment_accuracy
+
+#: Experiment 2's four conditions: name -> (kind, modality).
+CONDITIONS: dict[str, tuple[str, str]] = {
+    "ers_vision": ("ers", "vision"),
+    "ers_motor": ("ers", "motor"),
+    "entrain_vision": ("entrain", "vision"),
+    "entrain_motor": ("entrain", "motor"),
+}
+METRICS = ("vision_mse", "joint_rmse_deg", "recognition_acc", "gesture_type_acc")
+
+
+@dataclass
+class RecognitionTarget:
+    """What recognition compares against: the training sequences' closed-loop activations."""
+
+    reference: Reference
+    gesture_of: list[int]  # primitive label -> gesture-type id
+    gesture_names: list[str]
+
+
+def recognition_target(
+    network: PVMDNN, train_batch: dict[str, Tensor], gestures: Sequence[str], layers: Sequence[str] = ("VS", "PS")
+) -> RecognitionTarget:
+    """Build the nearest-neighbour reference from a batch holding every training sequence.
+
+    The label of a training sequence is its index ``idxd`` (the primitive), and ``gestures[i]``
+    names the gesture type of primitive i.
+    """
+    names = sorted(set(gestures))
+    gesture_of = [names.index(g) for g in gestures]
+    ref = build_reference(network, train_batch["vision"], train_batch["motor"], train_batch["idxd"],
+                          train_batch["idxd"], layers=layers)
+    return RecognitionTarget(ref, gesture_of, names)
+
+
+def vision_mse(predicted: Tensor, target: Tensor) -> float:
+    """Mean squared error per pixel."""
+    return float((predicted - target).pow(2).mean())
+
+
+def joint_rmse_deg(codec: SoftmaxCodec, predicted_motor: Tensor, target_deg: Tensor) -> float:
+    """RMSE (degrees) between the decoded predicted angles and the recorded ones."""
+    angles = codec.decode(predicted_motor.detach())
+    return float((angles - target_deg).pow(2).mean().sqrt())
+
+
+def generation_scores(network: PVMDNN, codec: SoftmaxCodec, batch: dict[str, Tensor]) -> tuple[dict, Rollout]:
+    """Experiment 1: closed-loop generation from each primitive's learned u^0 and the home input.
+
+    Returns ``vision_mse``, ``joint_rmse_deg`` and, as the yardstick of issue 7, ``mean_frame_mse``
+    (a predictor that outputs each sequence's mean frame at every step), with the rollout.
+    """
+    vision, motor = batch["vision"], batch["motor"]
+    with torch.no_grad():
+        u0 = network.learned_initial_internal(batch["idxd"])
+        r = network.imagine(u0, vision[:, 0], motor[:, 0], vision.shape[1] - 1)
+    target = vision[:, 1:]
+    mean_frame = target.mean(1, keepdim=True).expand_as(target)
+    scores = {
+        "vision_mse": vision_mse(r.vision, target),
+        "joint_rmse_deg": joint_rmse_deg(codec, r.motor, batch["joints"][:, 1:]),
+        "mean_frame_mse": vision_mse(mean_frame, target),
+    }
+    return scores, r
+
+
+def _condition_scores(
+    result: ERSResult, batch: dict[str, Tensor], codec: SoftmaxCodec, target: RecognitionTarget | None, skip: int
+) -> dict[str, float]:
+    steps = result.vision.shape[1]
+    length = batch["vision"].shape[1]
+    n = min(steps, length - 1)  # entry t predicts frame t+1
+    scores = {
+        "vision_mse": vision_mse(result.vision[:, :n], batch["vision"][:, 1 : n + 1]),
+        "joint_rmse_deg": joint_rmse_deg(codec, result.motor[:, :n], batch["joints"][:, 1 : n + 1]),
+    }
+    labels = batch["labels"][:, :steps]
+    if target is not None and bool((labels >= 0).all()):
+        pred = nearest_labels(target.reference, result.activations)  # (B, T')
+        scores["recognition_acc"] = segment_accuracy(pred, labels, skip=skip)
+        scores["gesture_type_acc"] = gesture_accuracy(pred, labels, target.gesture_of, skip=skip)
+    else:
+        scores["recognition_acc"] = scores["gesture_type_acc"] = math.nan
+    return scores
+
+
+def experiment2_scores(
+    network: PVMDNN,
+    codec: SoftmaxCodec,
+    batch: dict[str, Tensor],
+    config: ERSConfig,
+    target: RecognitionTarget | None,
+    conditions: Sequence[str] = tuple(CONDITIONS),
+    steps: int | None = None,
+    progress=None,
+) -> tuple[dict[str, dict[str, float]], dict[str, ERSResult]]:
+    """Experiment 2 on test sequences: ERS (both conditions in one batch) and entrainment.
+
+    Args:
+        network: The trained network (weights are left untouched).
+        codec: Decodes predicted softmax codes to degrees.
+        batch: ``vision`` (B, L, H, W), ``motor`` (B, L, D, S), ``joints`` (B, L, D), ``labels`` (B, L).
+        config: ERS settings (W, iterations, lr, ...).
+        target: Recognition reference (``None`` skips recognition: NaN scores).
+        conditions: A subset of :data:`CONDITIONS`.
+        steps: ERS time steps per sequence (default: all but the last frame).
+        progress: Passed to :meth:`ErrorRegression.run`.
+
+    Returns:
+        (condition -> metric -> value, condition -> :class:`ERSResult`).
+    """
+    unknown = [c for c in conditions if c not in CONDITIONS]
+    if unknown:
+        raise ValueError(f"unknown ERS test conditions {unknown}; expected some of {tuple(CONDITIONS)}")
+    vision, motor = batch["vision"], batch["motor"]
+    length = vision.shape[1]
+    steps = length - 1 if steps is None else min(int(steps), length - 1)
+    record = ("VS", "PS") if target is None else tuple(target.reference.layers)
+    results: dict[str, ERSResult] = {}
+    ers_conditions = [c for c in conditions if CONDITIONS[c][0] == "ers"]
+    if ers_conditions:  # all ERS conditions in one batch, one forward over all of them
+        b = vision.shape[0]
+        modality = [CONDITIONS[c][1] for c in ers_conditions for _ in range(b)]
+        k = len(ers_conditions)
+        res = ErrorRegression(network, config).run(
+            vision.repeat(k, 1, 1, 1), motor.repeat(k, 1, 1, 1), steps=steps, modality=modality,
+            record=record, progress=progress)
+        for i, c in enumerate(ers_conditions):
+            results[c] = res.select(slice(i * b, (i + 1) * b))
+    for c in conditions:
+        if CONDITIONS[c][0] == "entrain":
+            results[c] = entrain(network, vision, motor, CONDITIONS[c][1], record=record, steps=steps)
+    scores = {c: _condition_scores(results[c], batch, codec, target, config.window) for c in conditions}
+    return scores, results
