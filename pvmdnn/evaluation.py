@@ -112,6 +112,7 @@ def experiment2_scores(
     conditions: Sequence[str] = tuple(CONDITIONS),
     steps: int | None = None,
     progress=None,
+    record: Sequence[str] = (),
 ) -> tuple[dict[str, dict[str, float]], dict[str, ERSResult]]:
     """Experiment 2 on test sequences: ERS (both conditions in one batch) and entrainment.
 
@@ -124,6 +125,7 @@ def experiment2_scores(
         conditions: A subset of :data:`CONDITIONS`.
         steps: ERS time steps per sequence (default: all but the last frame).
         progress: Passed to :meth:`ErrorRegression.run`.
+        record: Layers to record besides the recognition layers (e.g. ``("PF",)`` for Fig. 4).
 
     Returns:
         (condition -> metric -> value, condition -> :class:`ERSResult`).
@@ -134,7 +136,8 @@ def experiment2_scores(
     vision, motor = batch["vision"], batch["motor"]
     length = vision.shape[1]
     steps = length - 1 if steps is None else min(int(steps), length - 1)
-    record = ("VS", "PS") if target is None else tuple(target.reference.layers)
+    base = ("VS", "PS") if target is None else tuple(target.reference.layers)
+    record = base + tuple(k for k in record if k not in base)
     results: dict[str, ERSResult] = {}
     ers_conditions = [c for c in conditions if CONDITIONS[c][0] == "ers"]
     if ers_conditions:  # all ERS conditions in one batch, one forward over all of them
