@@ -1,0 +1,525 @@
+"""Error regression scheme (ERS, Section II.F) and the sensory-entrainment baselines (IV.B).
+
+ERS infers the intention behind observed visuo-proprioceptive patterns by minimising the
+prediction error in a sliding temporal window of the immediate past, updating only the
+window's initial internal states U_{t-W} while the kernels, weights and biases stay fixed.
+
+Time convention (the same as :meth:`pvmdnn.network.PVMDNN.rollout`): a sequence has frames
+0..T-1 and network step t takes input t and predicts frame t+1. At ERS time step t the frames
+0..t have been observed. The window starts at s = max(0, t - W) and holds n = t - s steps:
+
+    U_s  --step s (input V^s, P^s)-->  prediction of frame s+1
+         --step s+1 (own prediction)-->  ...  --step t-1-->  prediction of frame t
+
+The window's error is the weighted sum
+
+    E = w_V E_V + w_P E_P,   E_V = Σ_{τ=s+1..t} Σ_i (V̄_i^τ - V_i^τ)^2,
+                             E_P = Σ_{τ=s+1..t} Σ_i P̄_i^τ log(P̄_i^τ / P_i^τ)     (Eq. (6)-(7))
+
+(w_V, w_P) = (1, 0) for visual PE minimisation, (0, 1) for proprioceptive, (1, 1) for both.
+Its gradient with respect to U_s (the u of all six context layers V_F, V_M, V_S, P_F, P_M,
+P_S) drives ``iterations`` Adam updates of U_s. The optimised closed-loop rollout is then run
+one step further (step t, input = its own prediction of frame t) to emit the one-step-ahead
+prediction of frame t+1, and the window slides: once t >= W the next window starts at s+1,
+warm-started from the optimised trajectory's state after step s ("the second window step").
+While t < W the window starts at the sequence start, from neutral states u = 0 that are
+optimised as well.
+
+Design choices (documented deviations / specifics):
+
+* Activations of the window start: at the sequence start (s = 0), v = tanh(U_0) as for the
+  learned initial states (:meth:`pvmdnn.network.State.from_internal`). For s > 0 the window
+  starts at a state *inside* a trajectory, whose activations are the context activations
+  v = 1.7159 tanh(2u/3); with ``window_start_activation="context"`` (default) they are derived
+  that way, so a warm-started window reproduces the trajectory it came from exactly. Set
+  ``"tanh"`` to always use tanh(u).
+* First input of the window: frame s of the observation for the modalities whose error is
+  minimised (w > 0). For a modality whose error is *not* minimised (e.g. proprioception in the
+  visual condition) the observation is, in the paper's setting, unavailable: with
+  ``unobserved_first_input="prediction"`` (default) the window then starts from the network's
+  own prediction of frame s taken from the previous optimised trajectory (exactly what the
+  closed loop fed at that step), so nothing of the unobserved modality leaks in after frame 0.
+  Frame 0 (the home position, shared by all primitives) is always taken from the observation.
+  ``"observation"`` feeds the observed frame s for both modalities.
+* Losses are summed over the batch and Adam is element-wise, so batch elements are
+  independent: a batch gives the same result as running its elements one by one (up to
+  floating-point summation order), and several conditions can run in one batch via
+  per-element modality weights.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, fields
+from typing import Literal
+
+import torch
+from torch import Tensor
+
+from pvmdnn.network import LAYERS, PVMDNN, Rollout, State, context_activation, prediction_errors
+
+Modality = Literal["vision", "motor", "both"]
+MODALITIES: tuple[str, ...] = ("vision", "motor", "both")
+DEFAULT_RECORD: tuple[str, ...] = ("VS", "PS", "PF")
+INFERENCE_MODE_MESSAGE = (
+    "ERS back-propagates the prediction error and needs autograd, but torch.inference_mode() is "
+    "enabled; run it outside inference mode (with Lightning: use Trainer(inference_mode=False))."
+)
+
+
+class ERSDivergenceError(RuntimeError):
+    """The window's loss, internal states or predictions became NaN/inf during ERS.
+
+    Attributes:
+        step: The ERS time step t at which it was detected.
+    """
+
+    def __init__(self, step: int, message: str) -> None:
+        super().__init__(message)
+        self.step = step
+
+
+def _is_number(value: object) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _integer_at_least(key: str, value: object, low: int) -> int:
+    if not _is_number(value) or not math.isfinite(value) or int(value) != value or value < low:
+        raise ValueError(f"{key} must be an integer >= {low}, got {value!r}")
+    return int(value)
+
+
+@dataclass
+class ERSConfig:
+    """Settings of the error regression scheme (paper, IV.B: W=30, 50 iterations, Adam lr 0.1).
+
+    Args:
+        window: Window size W (steps of the immediate past), >= 1.
+        iterations: Adam updates of U_{t-W} per time step, >= 1.
+        lr: Adam learning rate, > 0 and finite.
+        modality: Which prediction error is minimised: ``"vision"`` (E_V), ``"motor"`` (E_P)
+            or ``"both"`` (w_V E_V + w_P E_P). Can be overridden per batch element in
+            :meth:`ErrorRegression.run`.
+        vision_weight: w_V used when vision is minimised, >= 0.
+        motor_weight: w_P used when proprioception is minimised, >= 0.
+        keep_moments: Keep Adam's moments (and step count) across time steps, carrying them
+            over when the window slides; ``False`` starts a fresh Adam at every time step.
+        betas: Adam's (β1, β2).
+        window_start_activation: ``"context"`` or ``"tanh"``: activations of a window start
+            s > 0 (see the module docstring); s = 0 always uses tanh(U_0).
+        unobserved_first_input: ``"prediction"`` or ``"observation"``: the window's first input
+            for a modality whose error is not minimised (see the module docstring).
+    """
+
+    window: int = 30
+    iterations: int = 50
+    lr: float = 0.1
+    modality: Modality = "vision"
+    vision_weight: float = 1.0
+    motor_weight: float = 1.0
+    keep_moments: bool = False
+    betas: tuple[float, float] = (0.9, 0.999)
+    window_start_activation: Literal["context", "tanh"] = "context"
+    unobserved_first_input: Literal["prediction", "observation"] = "prediction"
+
+    def __post_init__(self) -> None:
+        self.window = _integer_at_least("ers.window (W)", self.window, 1)
+        self.iterations = _integer_at_least("ers.iterations", self.iterations, 1)
+        if not (_is_number(self.lr) and math.isfinite(self.lr) and self.lr > 0):
+            raise ValueError(f"ers.lr must be a finite number > 0, got {self.lr!r}")
+        if self.modality not in MODALITIES:
+            raise ValueError(f"ers.modality must be one of {MODALITIES}, got {self.modality!r}")
+        for key in ("vision_weight", "motor_weight"):
+            value = getattr(self, key)
+            if not (_is_number(value) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"ers.{key} must be a finite number >= 0, got {value!r}")
+        self.betas = tuple(float(b) for b in self.betas)
+        if len(self.betas) != 2 or not all(0.0 <= b < 1.0 for b in self.betas):
+            raise ValueError(f"ers.betas must be two numbers in [0, 1), got {self.betas!r}")
+        if self.window_start_activation not in ("context", "tanh"):
+            raise ValueError("ers.window_start_activation must be 'context' or 'tanh', "
+                             f"got {self.window_start_activation!r}")
+        if self.unobserved_first_input not in ("prediction", "observation"):
+            raise ValueError("ers.unobserved_first_input must be 'prediction' or 'observation', "
+                             f"got {self.unobserved_first_input!r}")
+
+    def modality_weights(self, modality: str) -> tuple[float, float]:
+        """(w_V, w_P) of a named condition."""
+        if modality not in MODALITIES:
+            raise ValueError(f"modality must be one of {MODALITIES}, got {modality!r}")
+        return (self.vision_weight if modality in ("vision", "both") else 0.0,
+                self.motor_weight if modality in ("motor", "both") else 0.0)
+
+
+@dataclass
+class ERSResult:
+    """Per-time-step output of ERS (or of an entrainment baseline), over t = 0..T'-1.
+
+    Entry t of every per-step field belongs to ERS time step t, at which frames 0..t were
+    observed; ``vision[:, t]`` / ``motor[:, t]`` are the one-step-ahead predictions of
+    frame t+1.
+
+    Attributes:
+        vision: Predictions of frame t+1, (B, T', H, W).
+        motor: Softmax predictions of frame t+1, (B, T', D, S).
+        vision_error: E_V of the prediction at t against the observed frame t+1, (B, T');
+            NaN where frame t+1 is not in the input.
+        motor_error: E_P (KL) of the prediction at t against frame t+1, (B, T'); NaN likewise.
+        activations: layer -> v at time step t along the optimised trajectory (the state after
+            the step that takes input t and predicts frame t+1), (B, T', *layer_shape).
+        weights: (w_V, w_P) per batch element, (B, 2).
+        window_error: w_V E_V + w_P E_P over the window after optimisation, (B, T') (0 at t=0,
+            where the window is empty). ``None`` for entrainment.
+        window_error_initial: The same error before this step's first update (from the
+            warm-started U_{t-W}), (B, T'). ``None`` for entrainment.
+        window_vision_error: Unweighted E_V over the window after optimisation, (B, T').
+        window_motor_error: Unweighted E_P over the window after optimisation, (B, T').
+        window_start: The window start s of each step, (T',) long. ``None`` for entrainment.
+        final_window_initial: The optimised U_s of the last window, layer -> (B, *shape).
+    """
+
+    vision: Tensor
+    motor: Tensor
+    vision_error: Tensor
+    motor_error: Tensor
+    activations: dict[str, Tensor] = field(default_factory=dict)
+    weights: Tensor | None = None
+    window_error: Tensor | None = None
+    window_error_initial: Tensor | None = None
+    window_vision_error: Tensor | None = None
+    window_motor_error: Tensor | None = None
+    window_start: Tensor | None = None
+    final_window_initial: dict[str, Tensor] | None = None
+
+    def select(self, index: int | slice | Tensor) -> ERSResult:
+        """The result of a subset of the batch (e.g. one condition of a mixed batch)."""
+        if isinstance(index, int):
+            raise ValueError("select() keeps the batch dimension: pass a slice or an index tensor")
+        out = {}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.name == "window_start" or value is None:
+                out[f.name] = value
+            elif isinstance(value, dict):
+                out[f.name] = {k: x[index] for k, x in value.items()}
+            else:
+                out[f.name] = value[index]
+        return ERSResult(**out)
+
+
+ProgressFn = Callable[[int, int, Tensor], None]
+
+
+def _check_inputs(network: PVMDNN, vision: Tensor, motor: Tensor) -> tuple[int, int]:
+    if vision.dim() != 4 or tuple(vision.shape[2:]) != network.image_size:
+        raise ValueError(f"vision must be (B, T, {network.image_size[0]}, {network.image_size[1]}), "
+                         f"got {tuple(vision.shape)}")
+    want = (network.num_joints, network.softmax_units)
+    if motor.dim() != 4 or tuple(motor.shape[2:]) != want:
+        raise ValueError(f"motor must be (B, T, {want[0]}, {want[1]}), got {tuple(motor.shape)}")
+    if vision.shape[:2] != motor.shape[:2]:
+        raise ValueError(f"vision and motor disagree on (B, T): {tuple(vision.shape[:2])} vs "
+                         f"{tuple(motor.shape[:2])}")
+    return vision.shape[0], vision.shape[1]
+
+
+def _one_step_errors(vision_pred: Tensor, motor_log: Tensor, vision: Tensor, motor: Tensor
+                     ) -> tuple[Tensor, Tensor]:
+    """E_V, E_P of predictions (B, T', ...) of frames 1..T' against the observations (B, T, ...).
+
+    Returns two (B, T') tensors, NaN where frame t+1 is beyond the observation.
+    """
+    b, steps = vision_pred.shape[:2]
+    have = min(steps, vision.shape[1] - 1)
+    e_v = vision_pred.new_full((b, steps), math.nan)
+    e_p = vision_pred.new_full((b, steps), math.nan)
+    if have > 0:
+        tv, tm = vision[:, 1:have + 1], motor[:, 1:have + 1]
+        e_v[:, :have] = (tv - vision_pred[:, :have]).pow(2).flatten(2).sum(2)
+        e_p[:, :have] = (torch.xlogy(tm, tm) - tm * motor_log[:, :have]).flatten(2).sum(2)
+    return e_v, e_p
+
+
+class ErrorRegression:
+    """Online inference of the internal states U_{t-W} by minimising windowed prediction error.
+
+    Args:
+        network: A trained :class:`~pvmdnn.network.PVMDNN`; its weights are frozen during
+            :meth:`run` (``requires_grad`` is switched off and restored afterwards) and never
+            modified.
+        config: :class:`ERSConfig`.
+    """
+
+    def __init__(self, network: PVMDNN, config: ERSConfig | None = None) -> None:
+        self.network = network
+        self.config = config or ERSConfig()
+
+    # ------------------------------------------------------------------ helpers
+    def modality_weights(self, modality: str | Sequence[str] | Tensor | None, batch_size: int,
+                         like: Tensor) -> Tensor:
+        """Per-element (w_V, w_P), (B, 2), from a name, one name per element, or a (B, 2) tensor."""
+        cfg = self.config
+        if modality is None:
+            modality = cfg.modality
+        if isinstance(modality, str):
+            w = like.new_tensor([cfg.modality_weights(modality)]).expand(batch_size, 2)
+        elif isinstance(modality, Tensor):
+            w = modality.to(dtype=like.dtype, device=like.device)
+            if w.shape == (2,):
+                w = w.expand(batch_size, 2)
+            if w.shape != (batch_size, 2):
+                raise ValueError(f"modality weights must have shape ({batch_size}, 2) = (w_V, w_P) per "
+                                 f"element, got {tuple(w.shape)}")
+            if not (torch.isfinite(w).all() and (w >= 0).all()):
+                raise ValueError(f"modality weights must be finite and >= 0, got {w.tolist()}")
+        else:
+            names = list(modality)
+            if len(names) != batch_size:
+                raise ValueError(f"got {len(names)} modalities for a batch of {batch_size}")
+            w = like.new_tensor([cfg.modality_weights(m) for m in names])
+        return w.contiguous()
+
+    def _window_state(self, u: dict[str, Tensor], start: int) -> State:
+        """The window's initial State from U_s (see the module docstring for the activations)."""
+        if start == 0 or self.config.window_start_activation == "tanh":
+            return State.from_internal(u)
+        return State(dict(u), {k: context_activation(x) for k, x in u.items()})
+
+    @staticmethod
+    def _window_error(r: Rollout, n: int, target_v: Tensor, target_m: Tensor, w: Tensor) -> Tensor:
+        """E = w_V E_V + w_P E_P per element, (B,), of the first n predictions of ``r``.
+
+        The targets must already be cleaned (zeros for a modality of weight 0), so that an
+        unused, unobserved modality may hold anything (even NaN) without reaching the gradient.
+        """
+        window = Rollout(r.vision[:, :n], r.motor[:, :n], r.motor_log[:, :n])
+        e_v, e_p = prediction_errors(window, target_v, target_m)
+        return w[:, 0] * e_v + w[:, 1] * e_p
+
+    # ------------------------------------------------------------------ ERS
+    def run(
+        self,
+        vision: Tensor,
+        motor: Tensor,
+        steps: int | None = None,
+        modality: str | Sequence[str] | Tensor | None = None,
+        record: tuple[str, ...] | str = DEFAULT_RECORD,
+        progress: ProgressFn | None = None,
+    ) -> ERSResult:
+        """Run ERS over the observed sequences.
+
+        Args:
+            vision: Observed frames V̄, (B, T, H, W).
+            motor: Observed softmax codes P̄, (B, T, D, S).
+            steps: Number of ERS time steps T' (t = 0..T'-1), 1 <= T' <= T; default T (the last
+                prediction, of frame T, has no observation to compare with).
+            modality: Condition(s): a name (``"vision"``, ``"motor"``, ``"both"``), one name per
+                batch element, or a (B, 2) tensor of (w_V, w_P) per element (a row of zeros is a
+                pure closed-loop control without minimisation); default ``config.modality``.
+            record: Layers whose activations to return (``"all"`` for every layer).
+            progress: Called as ``progress(t, T', window_error (B,))`` after every time step.
+
+        Returns:
+            :class:`ERSResult`.
+
+        Raises:
+            RuntimeError: If called under ``torch.inference_mode()``.
+            ERSDivergenceError: If the loss, U_{t-W} or the predictions become NaN/inf.
+        """
+        if torch.is_inference_mode_enabled():
+            raise RuntimeError(INFERENCE_MODE_MESSAGE)
+        net = self.network
+        batch, length = _check_inputs(net, vision, motor)
+        steps = length if steps is None else int(steps)
+        if not 1 <= steps <= length:
+            raise ValueError(f"steps must be in [1, {length}] for sequences of {length} frames, got {steps}")
+        record = LAYERS if record == "all" else tuple(record)
+        unknown = [k for k in record if k not in LAYERS]
+        if unknown:
+            raise ValueError(f"unknown layers to record {unknown}; expected some of {LAYERS}")
+        vision, motor = vision.detach(), motor.detach()
+        w = self.modality_weights(modality, batch, vision)  # (B, 2)
+        frozen = [(p, p.requires_grad) for p in net.weights()]
+        try:
+            for p, _ in frozen:
+                p.requires_grad_(False)
+            with torch.enable_grad():
+                return self._run(vision, motor, steps, w, record, progress)
+        finally:
+            for p, flag in frozen:
+                p.requires_grad_(flag)
+
+    def optimise_window(
+        self,
+        params: dict[str, Tensor],
+        optimizer: torch.optim.Optimizer,
+        start: int,
+        vision_in: Tensor,
+        motor_in: Tensor,
+        target_v: Tensor,
+        target_m: Tensor,
+        w: Tensor,
+        step: int = -1,
+    ) -> Tensor:
+        """``config.iterations`` Adam updates of the window's initial states U_s (in place).
+
+        Args:
+            params: Leaf tensors U_s, layer -> (B, *shape), requiring grad, owned by ``optimizer``.
+            optimizer: The Adam over ``params``.
+            start: Window start s (s = 0 derives the activations as tanh(U_0)).
+            vision_in: First visual input, (B, 1, H, W).
+            motor_in: First proprioceptive input, (B, 1, D, S).
+            target_v: Cleaned visual targets of frames s+1..t, (B, n, H, W), n >= 1.
+            target_m: Cleaned proprioceptive targets, (B, n, D, S).
+            w: (w_V, w_P) per element, (B, 2).
+            step: The ERS time step t, for error messages.
+
+        Returns:
+            The window error E before the first update, (B,).
+        """
+        net, cfg = self.network, self.config
+        n = target_v.shape[1]
+        before = target_v.new_zeros(target_v.shape[0])
+        for i in range(cfg.iterations):
+            optimizer.zero_grad(set_to_none=True)
+            r = net.rollout(self._window_state(params, start), n, "closed", vision_in, motor_in)
+            e = self._window_error(r, n, target_v, target_m, w)
+            if i == 0:
+                before = e.detach()
+            e.sum().backward()  # summed over the batch: per-element gradients
+            try:
+                optimizer.step()
+            except RuntimeError as exc:  # e.g. lr / (1 - β1^k) overflowing float32
+                raise ERSDivergenceError(
+                    step, f"ERS diverged at time step t={step} (window start s={start}), iteration {i}: "
+                          f"the Adam update failed ({exc}); lower ers.lr (now {cfg.lr})") from exc
+        return before
+
+    def _run(self, vision: Tensor, motor: Tensor, steps: int, w: Tensor, record: tuple[str, ...],
+             progress: ProgressFn | None) -> ERSResult:
+        net, cfg = self.network, self.config
+        batch = vision.shape[0]
+        big_w = cfg.window
+        # Leaf tensors U_s (layer -> (B, *shape)): the only thing the optimiser touches.
+        params = {k: x.detach().clone().requires_grad_(True)
+                  for k, x in net.neutral_initial_internal(batch).items()}
+        observed = (w > 0).view(batch, 2, 1, 1)  # [:, 0] masks (B, H, W) frames, [:, 1] (B, D, S) codes
+        feed_prediction = cfg.unobserved_first_input == "prediction"
+        first_v, first_m = vision[:, 0], motor[:, 0]  # inputs of the window's first step
+        start = 0
+        optimizer: torch.optim.Adam | None = None
+        prev: Rollout | None = None  # the previous step's optimised trajectory
+        out_v, out_m, out_mlog = [], [], []
+        err, err0, err_v, err_p = (vision.new_zeros(batch, steps) for _ in range(4))
+        acts: dict[str, list[Tensor]] = {k: [] for k in record}
+        for t in range(steps):
+            s = max(0, t - big_w)
+            n = t - s
+            if s != start:  # slide by one: warm-start from the state after step s-1 = the old start
+                assert prev is not None and s == start + 1
+                with torch.no_grad():
+                    for k, p in params.items():
+                        p.copy_(prev.internal[k][:, 0])
+                    first_v, first_m = vision[:, s], motor[:, s]
+                    if feed_prediction:
+                        first_v = torch.where(observed[:, 0], first_v, prev.vision[:, 0])
+                        first_m = torch.where(observed[:, 1], first_m, prev.motor[:, 0])
+                start = s
+            if optimizer is None or not cfg.keep_moments:
+                optimizer = torch.optim.Adam(list(params.values()), lr=cfg.lr, betas=cfg.betas)
+            v_in, m_in = first_v.unsqueeze(1), first_m.unsqueeze(1)  # (B, 1, H, W), (B, 1, D, S)
+            target_v, target_m = vision[:, s + 1:t + 1], motor[:, s + 1:t + 1]  # frames s+1..t
+            clean_v = torch.where(observed[:, 0, None], target_v, 0.0)  # (B, n, H, W)
+            clean_m = torch.where(observed[:, 1, None], target_m, 0.0)  # (B, n, D, S)
+            if n > 0:
+                err0[:, t] = self.optimise_window(params, optimizer, s, v_in, m_in, clean_v, clean_m, w, t)
+            with torch.no_grad():
+                # The optimised window, continued one step: output n predicts frame t+1.
+                r = net.rollout(self._window_state(params, s), n + 1, "closed", v_in, m_in, record="all")
+                if n > 0:
+                    err[:, t] = self._window_error(r, n, clean_v, clean_m, w)
+                    window = Rollout(r.vision[:, :n], r.motor[:, :n], r.motor_log[:, :n])
+                    err_v[:, t], err_p[:, t] = prediction_errors(window, target_v, target_m)  # unweighted
+                finite = torch.stack([
+                    torch.isfinite(err[:, t]).all(), torch.isfinite(err0[:, t]).all(),
+                    torch.isfinite(r.vision[:, -1]).all(), torch.isfinite(r.motor_log[:, -1]).all(),
+                    *(torch.isfinite(p).all() for p in params.values()),
+                ])
+                if not bool(finite.all()):
+                    what = ["window error after optimisation", "window error before optimisation",
+                            "visual prediction", "proprioceptive prediction",
+                            *(f"U_{{t-W}}[{k}]" for k in params)]
+                    bad = [name for name, ok in zip(what, finite.tolist()) if not ok]
+                    raise ERSDivergenceError(
+                        t, f"ERS diverged at time step t={t} (window start s={s}): non-finite "
+                           f"{', '.join(bad)}; lower ers.lr (now {cfg.lr}) or check the observations "
+                           "for NaN/inf")
+                out_v.append(r.vision[:, -1])
+                out_m.append(r.motor[:, -1])
+                out_mlog.append(r.motor_log[:, -1])
+                for k in record:
+                    acts[k].append(r.activations[k][:, -1])
+            prev = r
+            if progress is not None:
+                progress(t, steps, err[:, t])
+        pred_v, pred_m, pred_mlog = torch.stack(out_v, 1), torch.stack(out_m, 1), torch.stack(out_mlog, 1)
+        e_v1, e_p1 = _one_step_errors(pred_v, pred_mlog, vision, motor)
+        return ERSResult(
+            vision=pred_v,  # (B, T', H, W)
+            motor=pred_m,  # (B, T', D, S)
+            vision_error=e_v1,
+            motor_error=e_p1,
+            activations={k: torch.stack(x, 1) for k, x in acts.items()},
+            weights=w,
+            window_error=err,
+            window_error_initial=err0,
+            window_vision_error=err_v,
+            window_motor_error=err_p,
+            window_start=torch.tensor([max(0, t - big_w) for t in range(steps)], dtype=torch.long,
+                                      device=vision.device),
+            final_window_initial={k: p.detach().clone() for k, p in params.items()},
+        )
+
+
+def entrain(
+    network: PVMDNN,
+    vision: Tensor,
+    motor: Tensor,
+    modality: Literal["vision", "motor"] = "vision",
+    record: tuple[str, ...] | str = DEFAULT_RECORD,
+    steps: int | None = None,
+) -> ERSResult:
+    """Sensory-entrainment baseline (IV.B): no error minimisation, neutral initial states u = 0.
+
+    Visual entrainment (``modality="vision"``) feeds the external frames V̄^t to V_I at every
+    step while proprioception runs in closed loop (rollout mode ``"vision_external"``);
+    proprioceptive entrainment (``"motor"``) feeds P̄^t and closes the visual loop
+    (``"motor_external"``). As in every rollout, the closed-loop modality's first input is its
+    frame 0 (the home position); its later frames are never read.
+
+    Args:
+        network: The trained network.
+        vision: Frames V̄, (B, T, H, W).
+        motor: Softmax codes P̄, (B, T, D, S).
+        modality: Which modality is external.
+        record: Layers whose activations to return.
+        steps: Time steps T' (default T); entry t predicts frame t+1.
+
+    Returns:
+        :class:`ERSResult` with the ``window_*`` fields set to ``None``.
+    """
+    if modality not in ("vision", "motor"):
+        raise ValueError(f"entrainment modality must be 'vision' or 'motor', got {modality!r}")
+    batch, length = _check_inputs(network, vision, motor)
+    steps = length if steps is None else int(steps)
+    if not 1 <= steps <= length:
+        raise ValueError(f"steps must be in [1, {length}] for sequences of {length} frames, got {steps}")
+    mode = "vision_external" if modality == "vision" else "motor_external"
+    with torch.no_grad():
+        u0 = network.neutral_initial_internal(batch)
+        r = network.rollout(u0, steps, mode, vision, motor, record=record)
+    e_v, e_p = _one_step_errors(r.vision, r.motor_log, vision, motor)
+    w = vision.new_tensor([[1.0, 0.0] if modality == "vision" else [0.0, 1.0]]).expand(batch, 2)
+    return ERSResult(vision=r.vision, motor=r.motor, vision_error=e_v, motor_error=e_p,
+                     activations=dict(r.activations), weights=w.contiguous())

@@ -1,0 +1,289 @@
+"""Tests of the error regression scheme and the sensory-entrainment baselines (tiny network)."""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import pytest
+import torch
+
+from pvmdnn.config import ProprioceptivePathwayConfig, VisualPathwayConfig
+from pvmdnn.ers import ErrorRegression, ERSConfig, ERSDivergenceError, entrain
+from pvmdnn.network import PVMDNN, prediction_errors
+
+torch.set_num_threads(1)
+
+N_SEQ, LENGTH = 3, 10
+
+
+def tiny_network() -> PVMDNN:
+    visual = VisualPathwayConfig(channels=(2, 3, 4), kernels=(3, 3, 3), strides=(1, 2, 2))
+    return PVMDNN((12, 16), 2, 10, 4, visual, ProprioceptivePathwayConfig(units=(6, 5, 4)))
+
+
+def smooth_sequences(n: int, length: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Moving gratings (n, T, 12, 16) in (-1, 1); softmax codes of two smooth joint angles (n, T, 2, 10)."""
+    t = torch.arange(length, dtype=torch.float32)
+    yy, xx = torch.meshgrid(torch.linspace(-1, 1, 12), torch.linspace(-1, 1, 16), indexing="ij")
+    vision = torch.stack([
+        0.8 * torch.sin(3 * xx * (1 + 0.3 * i) + 2 * yy + 0.5 * (1 + 0.5 * i) * t.view(-1, 1, 1))
+        for i in range(n)
+    ])
+    angles = torch.stack([
+        torch.stack([60 + 40 * torch.sin(0.4 * (1 + 0.3 * i) * t), 60 + 40 * torch.cos(0.3 * t + i)], -1)
+        for i in range(n)
+    ])  # (n, T, 2) degrees
+    refs = torch.linspace(0, 120, 10)
+    motor = torch.softmax(-((angles.unsqueeze(-1) - refs) ** 2) / (2 * (120 / 9) ** 2), -1)
+    return vision, motor
+
+
+@pytest.fixture(scope="module")
+def trained():
+    """A tiny network trained briefly (closed loop, E_V + E_P) on 3 smooth sequences."""
+    torch.manual_seed(0)
+    net = tiny_network()
+    vision, motor = smooth_sequences(N_SEQ, LENGTH)
+    opt = torch.optim.Adam(net.parameters(), lr=0.02)
+    index = torch.arange(N_SEQ)
+    for _ in range(80):
+        r = net.rollout(net.learned_initial_internal(index), LENGTH - 1, "closed", vision, motor)
+        e_v, e_p = prediction_errors(r, vision[:, 1:], motor[:, 1:])
+        opt.zero_grad()
+        (e_v + e_p).sum().backward()
+        opt.step()
+    net.zero_grad(set_to_none=True)
+    return net, vision, motor
+
+
+def small_config(**kw) -> ERSConfig:
+    return ERSConfig(**{"window": 3, "iterations": 5, "lr": 0.1, **kw})
+
+
+def test_ers_lowers_window_error(trained):
+    net, vision, motor = trained
+    w = 4
+    ers = ErrorRegression(net, ERSConfig(window=w, iterations=15, lr=0.1, modality="both"))
+    res = ers.run(vision[:1], motor[:1], steps=8)
+    assert res.window_error.shape == (1, 8)
+    assert res.window_start.tolist() == [0, 0, 0, 0, 0, 1, 2, 3]
+    assert res.window_error[0, 0] == 0  # empty window at t = 0
+    # Optimisation never ends above the warm-started start of the step, and lowers it on average.
+    assert (res.window_error[:, 1:] <= res.window_error_initial[:, 1:] + 1e-4).all()
+    assert res.window_error[:, 1:].sum() < 0.9 * res.window_error_initial[:, 1:].sum()
+    # At t = W the window is frames 1..W from the (optimised) sequence start: compare with
+    # the closed loop from the neutral states u = 0 over the same window.
+    with torch.no_grad():
+        r = net.rollout(net.neutral_initial_internal(1), w, "closed", vision[:1], motor[:1])
+    e_v, e_p = prediction_errors(r, vision[:1, 1:w + 1], motor[:1, 1:w + 1])
+    assert res.window_error[0, w] < 0.5 * (e_v + e_p)[0]
+    # The weighted error is the sum of the unweighted components for "both".
+    torch.testing.assert_close(res.window_error, res.window_vision_error + res.window_motor_error)
+
+
+def test_only_initial_states_change(trained):
+    net, vision, motor = trained
+    before = copy.deepcopy(net.state_dict())
+    net.visual.b_out.requires_grad_(False)  # a frozen flag must be restored as it was
+    try:
+        ErrorRegression(net, small_config(modality="both")).run(vision[:2], motor[:2], steps=5)
+        after = net.state_dict()
+        assert before.keys() == after.keys()
+        for k in before:
+            assert torch.equal(before[k], after[k]), k
+        assert net.visual.b_out.requires_grad is False
+        assert all(p.requires_grad for n, p in net.named_parameters() if n != "visual.b_out")
+        assert all(p.grad is None for p in net.parameters())
+    finally:
+        net.visual.b_out.requires_grad_(True)
+
+
+def test_result_fields(trained):
+    net, vision, motor = trained
+    res = ErrorRegression(net, small_config()).run(vision, motor, record="all")
+    b, t = N_SEQ, LENGTH
+    assert res.vision.shape == (b, t, 12, 16) and res.motor.shape == (b, t, 2, 10)
+    torch.testing.assert_close(res.motor.sum(-1), torch.ones(b, t, 2))
+    for k in ("VF", "VM", "VS", "PF", "PM", "PS"):
+        assert res.activations[k].shape == (b, t, *net.layer_shape(k))
+    assert res.weights.tolist() == [[1.0, 0.0]] * b
+    # One-step-ahead errors: entry t against frame t+1; the last has no target.
+    assert torch.isnan(res.vision_error[:, -1]).all() and torch.isfinite(res.vision_error[:, :-1]).all()
+    e_v = (vision[:, 1:] - res.vision[:, :-1]).pow(2).flatten(2).sum(2)
+    torch.testing.assert_close(res.vision_error[:, :-1], e_v)
+    assert set(res.final_window_initial) == set(res.activations)
+    sub = res.select(slice(1, 2))
+    assert sub.vision.shape == (1, t, 12, 16) and sub.window_start is res.window_start
+
+
+def test_zero_weights_reproduce_the_closed_loop(trained):
+    """Without minimisation the sliding warm start must reproduce one closed-loop trajectory."""
+    net, vision, motor = trained
+    ers = ErrorRegression(net, small_config(window=2, iterations=2))
+    res = ers.run(vision, motor, steps=8, modality=torch.zeros(N_SEQ, 2), record="all")
+    with torch.no_grad():
+        r = net.rollout(net.neutral_initial_internal(N_SEQ), 8, "closed", vision, motor, record="all")
+    torch.testing.assert_close(res.vision, r.vision, rtol=0, atol=1e-6)
+    torch.testing.assert_close(res.motor, r.motor, rtol=0, atol=1e-6)
+    for k, x in r.activations.items():
+        torch.testing.assert_close(res.activations[k], x, rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("dtype,atol", [(torch.float64, 1e-10), (torch.float32, 1e-4)])
+def test_batched_equals_one_by_one(trained, dtype, atol):
+    # float32: Adam's normalised step amplifies summation-order differences of batched vs
+    # single convolutions (~1e-5); float64 shows the elements are exactly independent.
+    net, vision, motor = trained
+    net = copy.deepcopy(net).to(dtype)
+    vision, motor = vision.to(dtype), motor.to(dtype)
+    ers = ErrorRegression(net, small_config(modality="vision"))
+    batched = ers.run(vision, motor, steps=6)
+    for i in range(N_SEQ):
+        one = ers.run(vision[i:i + 1], motor[i:i + 1], steps=6)
+        for name in ("vision", "motor", "window_error", "window_error_initial"):
+            torch.testing.assert_close(getattr(batched, name)[i:i + 1], getattr(one, name), rtol=0, atol=atol)
+        for k, x in one.activations.items():
+            torch.testing.assert_close(batched.activations[k][i:i + 1], x, rtol=0, atol=atol)
+
+
+def test_two_conditions_in_one_batch(trained):
+    net, vision, motor = trained
+    net = copy.deepcopy(net).double()
+    v, m = vision[:1].double().expand(2, -1, -1, -1), motor[:1].double().expand(2, -1, -1, -1)
+    ers = ErrorRegression(net, small_config())
+    both = ers.run(v, m, steps=6, modality=["vision", "motor"])
+    assert both.weights.tolist() == [[1.0, 0.0], [0.0, 1.0]]
+    for i, cond in enumerate(("vision", "motor")):
+        alone = ers.run(v[:1], m[:1], steps=6, modality=cond)
+        torch.testing.assert_close(both.vision[i:i + 1], alone.vision, rtol=0, atol=1e-10)
+        torch.testing.assert_close(both.window_error[i:i + 1], alone.window_error, rtol=0, atol=1e-10)
+    assert not torch.allclose(both.vision[0], both.vision[1])
+
+
+def test_unobserved_modality_does_not_leak(trained):
+    """In the visual condition only frame 0 of proprioception is read (the home position)."""
+    net, vision, motor = trained
+    other = motor.clone()
+    other[:, 1:] = motor[:, 1:].flip(-1)
+    ers = ErrorRegression(net, small_config(window=2, modality="vision"))
+    a = ers.run(vision[:1], motor[:1], steps=6)
+    b = ers.run(vision[:1], other[:1], steps=6)
+    torch.testing.assert_close(a.vision, b.vision, rtol=0, atol=0)
+    torch.testing.assert_close(a.window_error, b.window_error, rtol=0, atol=0)
+    # Feeding the observed frame s to the window's first step instead does read it.
+    cfg = small_config(window=2, modality="vision", unobserved_first_input="observation")
+    c = ErrorRegression(net, cfg).run(vision[:1], motor[:1], steps=6)
+    d = ErrorRegression(net, cfg).run(vision[:1], other[:1], steps=6)
+    # (Vision cannot differ yet: P^s reaches V_O first at step s+5, via P_F, P_M, P_S, V_S, V_M, V_F.)
+    assert not torch.equal(c.motor, d.motor)
+
+
+def test_keep_moments_and_progress(trained):
+    net, vision, motor = trained
+    calls = []
+    fresh = ErrorRegression(net, small_config()).run(vision[:1], motor[:1], steps=5)
+    kept = ErrorRegression(net, small_config(keep_moments=True)).run(
+        vision[:1], motor[:1], steps=5, progress=lambda t, n, e: calls.append((t, n, e.shape)))
+    assert calls == [(t, 5, (1,)) for t in range(5)]
+    torch.testing.assert_close(kept.vision[:, :2], fresh.vision[:, :2])  # t=0 no update; t=1 first Adam
+    assert not torch.allclose(kept.vision[:, 2:], fresh.vision[:, 2:])
+    assert torch.isfinite(kept.window_error).all()
+
+
+@pytest.mark.parametrize("modality,external,closed",
+                         [("vision", "vision", "motor"), ("motor", "motor", "vision")])
+def test_entrainment_uses_only_the_named_modality(trained, modality, external, closed):
+    net, vision, motor = trained
+    inputs = {"vision": vision, "motor": motor}
+    base = entrain(net, vision, motor, modality)
+    assert base.window_error is None and base.vision.shape == (N_SEQ, LENGTH, 12, 16)
+    # Changing the closed-loop modality's external frames (after frame 0) changes nothing.
+    changed = dict(inputs)
+    changed[closed] = inputs[closed].clone()
+    changed[closed][:, 1:] = inputs[closed][:, 1:].flip(-1)
+    same = entrain(net, changed["vision"], changed["motor"], modality)
+    torch.testing.assert_close(same.vision, base.vision, rtol=0, atol=0)
+    torch.testing.assert_close(same.motor, base.motor, rtol=0, atol=0)
+    # Changing the external modality does.
+    changed = dict(inputs)
+    changed[external] = inputs[external].clone()
+    changed[external][:, 1:] = inputs[external][:, 1:].flip(-1)
+    diff = entrain(net, changed["vision"], changed["motor"], modality)
+    assert not torch.allclose(diff.vision[:, 1:], base.vision[:, 1:])
+    # Entrainment is the rollout from neutral states in the matching mode.
+    mode = f"{external}_external"
+    with torch.no_grad():
+        r = net.rollout(net.neutral_initial_internal(N_SEQ), LENGTH, mode, vision, motor)
+    torch.testing.assert_close(base.vision, r.vision)
+
+
+@pytest.mark.parametrize("kwargs,key", [
+    ({"window": 0}, "window"),
+    ({"window": 2.5}, "window"),
+    ({"iterations": 0}, "iterations"),
+    ({"lr": 0.0}, "lr"),
+    ({"lr": -1.0}, "lr"),
+    ({"lr": math.nan}, "lr"),
+    ({"modality": "touch"}, "modality"),
+    ({"vision_weight": -1.0}, "vision_weight"),
+    ({"motor_weight": math.inf}, "motor_weight"),
+    ({"window_start_activation": "relu"}, "window_start_activation"),
+    ({"unobserved_first_input": "zeros"}, "unobserved_first_input"),
+])
+def test_config_validation(kwargs, key):
+    with pytest.raises(ValueError, match=key):
+        ERSConfig(**kwargs)
+
+
+def test_run_argument_validation(trained):
+    net, vision, motor = trained
+    ers = ErrorRegression(net, small_config())
+    with pytest.raises(ValueError, match="steps"):
+        ers.run(vision, motor, steps=LENGTH + 1)
+    with pytest.raises(ValueError, match="modalities"):
+        ers.run(vision, motor, modality=["vision"])
+    with pytest.raises(ValueError, match="shape"):
+        ers.run(vision, motor, modality=torch.ones(N_SEQ, 3))
+    with pytest.raises(ValueError, match="layers"):
+        ers.run(vision, motor, record=("VX",))
+    with pytest.raises(ValueError, match="motor"):
+        ers.run(vision, motor[:, :, :1])
+
+
+def test_nan_observation_raises_divergence(trained):
+    net, vision, motor = trained
+    poisoned = vision[:1].clone()
+    poisoned[:, 3] = math.nan  # first a target at t = 3 (window frames s+1..t)
+    with pytest.raises(ERSDivergenceError, match="t=3") as info:
+        ErrorRegression(net, small_config(modality="vision")).run(poisoned, motor[:1], steps=6)
+    assert info.value.step == 3
+
+
+def test_huge_learning_rate_raises_divergence(trained):
+    net, vision, motor = trained
+    with pytest.raises(ERSDivergenceError, match="ers.lr"):
+        ErrorRegression(net, small_config(lr=1e38)).run(vision[:1], motor[:1], steps=4)
+
+
+def test_nan_in_unused_modality_is_harmless(trained):
+    net, vision, motor = trained
+    unobserved = motor[:1].clone()
+    unobserved[:, 1:] = math.nan  # only frame 0 (the home position) is known
+    res = ErrorRegression(net, small_config(modality="vision")).run(vision[:1], unobserved, steps=6)
+    assert torch.isfinite(res.window_error).all() and torch.isfinite(res.vision).all()
+    assert torch.isnan(res.window_motor_error[:, 1:]).all()  # reported honestly
+
+
+def test_inference_mode_is_refused(trained):
+    net, vision, motor = trained
+    with torch.inference_mode(), pytest.raises(RuntimeError, match="inference_mode=False"):
+        ErrorRegression(net, small_config()).run(vision[:1], motor[:1], steps=3)
+
+
+def test_works_under_no_grad(trained):
+    net, vision, motor = trained
+    ers = ErrorRegression(net, small_config(modality="both"))
+    with torch.no_grad():
+        res = ers.run(vision[:1], motor[:1], steps=4)
+    assert (res.window_error[:, 1:] < res.window_error_initial[:, 1:]).all()
