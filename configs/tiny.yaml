@@ -13,13 +13,17 @@ trainer:
     init_args:
       save_dir: runs
       name: tiny
+  plugins:
+    - class_path: pvmdnn.checkpointing.AtomicCheckpointIO   # a kill while saving never breaks last.ckpt
   callbacks:
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
-      init_args:
-        monitor: val/loss
+      init_args:                 # last.ckpt every epoch (resume with --ckpt_path last) and the best
+        monitor: train/loss      # the paper validates on its training primitives: train/loss is that loss
         mode: min
         save_last: true
         save_top_k: 1
+        every_n_epochs: 1
+        save_on_train_epoch_end: true
         filename: "best-{epoch}"
 model:
   class_path: pvmdnn.lightning_module.PVMDNNModule

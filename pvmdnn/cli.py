@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 
 # Sizes that the data decides, linked into the model instead of being written twice.
@@ -20,6 +22,10 @@ class PVMDNNCLI(LightningCLI):
     Extra top-level keys: ``ckpt_path`` (resume: a path or ``last``) and ``test_after_fit``
     (run ``trainer.test``, the ERS scores, after training). Both are saved with the run's
     config, so a saved ``config.yaml`` can be passed back as ``--config``.
+
+    ``--ckpt_path last`` resumes the newest ``version_*/checkpoints/last.ckpt`` of the configured
+    TensorBoard logger (``save_dir``/``name``) and keeps logging into that version; the resumed
+    run's config is saved beside the first as ``config.resume<k>.yaml`` (nothing is overwritten).
     """
 
     def __init__(self, *args, **kwargs) -> None:
@@ -36,3 +42,24 @@ class PVMDNNCLI(LightningCLI):
                             help="Checkpoint to resume from (a path, or 'last' / 'best').")
         parser.add_argument("--test_after_fit", type=bool, default=True,
                             help="Run trainer.test (ERS scores) on the best checkpoint after fitting.")
+
+    def before_instantiate_classes(self) -> None:
+        if self.config.get("ckpt_path") != "last":
+            return
+        logger = self.config.trainer.get("logger")
+        init = getattr(logger, "init_args", None) if logger not in (None, True, False) else None
+        if init is None or not hasattr(init, "save_dir"):
+            return  # no versioned logger to search: Lightning resolves 'last' in the checkpoint folder
+        root = Path(init.save_dir) / (init.get("name") or "lightning_logs")
+        found = sorted(root.glob("version_*/checkpoints/last.ckpt"), key=lambda p: p.stat().st_mtime)
+        if not found:
+            raise FileNotFoundError(f"--ckpt_path last: no version_*/checkpoints/last.ckpt under {root}")
+        last = found[-1]
+        init.version = last.parents[1].name.removeprefix("version_")
+        if init.version.isdigit():
+            init.version = int(init.version)
+        self.config.ckpt_path = str(last)
+        k = 1
+        while (last.parents[1] / f"config.resume{k}.yaml").exists():
+            k += 1
+        self.save_config_kwargs["config_filename"] = f"config.resume{k}.yaml"

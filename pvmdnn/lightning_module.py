@@ -18,6 +18,19 @@ from pvmdnn.ers import ERSConfig
 from pvmdnn.evaluation import CONDITIONS, RecognitionTarget, experiment2_scores, recognition_target
 from pvmdnn.network import PVMDNN, Rollout, prediction_errors
 
+SIZE_KEYS = ("image_size", "num_joints", "softmax_units", "num_sequences", "visual", "proprio")
+
+
+def _norm(value: Any) -> Any:
+    """Comparable form of a size hyperparameter (dataclasses, tuples and lists alike)."""
+    if hasattr(value, "__dataclass_fields__"):
+        return {k: _norm(getattr(value, k)) for k in value.__dataclass_fields__}
+    if isinstance(value, dict):
+        return {k: _norm(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_norm(v) for v in value]
+    return value
+
 
 class NonFiniteLossError(FloatingPointError):
     """The loss or a gradient became NaN or inf."""
@@ -147,6 +160,7 @@ class PVMDNNModule(L.LightningModule):
 
     def validation_step(self, batch: dict[str, Tensor], batch_idx: int) -> None:
         _, e_v, e_p = self.losses(batch)
+        self._check_finite("val", E_V=e_v, E_P=e_p)
         bs = batch["vision"].shape[0]
         self.log("val/loss", e_v + e_p, prog_bar=True, batch_size=bs, sync_dist=True)
         self.log("val/E_V", e_v, batch_size=bs, sync_dist=True)
@@ -183,6 +197,17 @@ class PVMDNNModule(L.LightningModule):
                     f"train: gradient of {name} is not finite at epoch {self.current_epoch}, global step "
                     f"{self.global_step}; stopping (the last good checkpoint is kept)."
                 )
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """Refuse a checkpoint of a model with other sizes, naming what differs."""
+        saved = checkpoint.get("hyper_parameters", {})
+        diffs = [f"{k}: checkpoint {saved[k]!r}, this model {self.hparams[k]!r}"
+                 for k in SIZE_KEYS if k in saved and k in self.hparams and _norm(saved[k]) != _norm(self.hparams[k])]
+        own = self.state_dict()
+        diffs += [f"{k}: checkpoint shape {tuple(v.shape)}, this model {tuple(own[k].shape)}"
+                  for k, v in checkpoint.get("state_dict", {}).items() if k in own and own[k].shape != v.shape]
+        if diffs:
+            raise ValueError("the checkpoint was made by a model of other sizes:\n  " + "\n  ".join(diffs))
 
     def configure_optimizers(self) -> torch.optim.Optimizer:
         return self.optimizer_factory(self.parameters())
