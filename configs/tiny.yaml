@@ -25,6 +25,12 @@ trainer:
         every_n_epochs: 1
         save_on_train_epoch_end: true
         filename: "best-{epoch}"
+    - class_path: callbacks.GenerationCheck
+      init_args: {every_n_epochs: 1, num_pictures: 2}
+    - class_path: callbacks.InitialStatePCA
+      init_args: {every_n_epochs: 1}
+    - class_path: callbacks.ERSEvaluation
+      init_args: {every_n_epochs: 2, num_sequences: 1, steps: 20, window: 4, iterations: 2}
 model:
   class_path: pvmdnn.lightning_module.PVMDNNModule
   init_args:
@@ -42,8 +48,22 @@ model:
       init_args:
         lr: 0.01
     image_log_every_n_epochs: 10
+    ers: {window: 4, iterations: 3, lr: 0.1}
+    test_steps: 30
 data:
-  class_path: datamodules.SequenceDataModule
-  init_args:
-    train_path: null
-test_after_fit: false
+  class_path: datamodules.PrimitivesDataModule
+  init_args:                     # 4 short primitives at 24x32: a few seconds to simulate
+    data_dir: data
+    length: 16
+    cycles: 1.5
+    onset: 1
+    rest: 4
+    ramp: 2
+    delay: 3
+    control_dt: 0.1
+    primitives: [L-full-half, R-none-full, B-full-full, B-half-half]
+    num_test_sequences: 1
+    test_segments: 4
+    image_height: 24
+    image_width: 32
+test_after_fit: true

@@ -55,3 +55,15 @@ def smooth_sequences(n: int, length: int, image_size: tuple[int, int], seed: int
 @pytest.fixture
 def tiny_net() -> PVMDNN:
     return tiny_network()
+
+
+@pytest.fixture(scope="session")
+def tiny_data_dir(tmp_path_factory) -> Path:
+    """A data folder shared by the tests that run configs/tiny.yaml (simulated once per session)."""
+    return tmp_path_factory.mktemp("tiny_data")
+
+
+def tiny_args(tmp: Path, data_dir: Path, *extra: str) -> list[str]:
+    """Command-line arguments that run configs/tiny.yaml with logs under ``tmp`` and data in ``data_dir``."""
+    return ["--config", str(ROOT / "configs" / "tiny.yaml"), "--trainer.logger.init_args.save_dir",
+            str(tmp / "runs"), "--data.init_args.data_dir", str(data_dir), *extra]

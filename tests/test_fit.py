@@ -7,9 +7,10 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import ROOT
+from conftest import ROOT, tiny_args
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
+from pvmdnn.evaluation import CONDITIONS, METRICS
 from pvmdnn.lightning_module import PVMDNNModule
 
 
@@ -29,22 +30,10 @@ def events(log_dir) -> EventAccumulator:
 
 
 @pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory):
+def tiny_run(tmp_path_factory, tiny_data_dir):
     tmp = tmp_path_factory.mktemp("fit")
-    args = ["--config", str(ROOT / "configs" / "tiny.yaml"), "--trainer.logger.init_args.save_dir",
-            str(tmp / "runs"), "--trainer.max_epochs", "40", *tiny_data_args(tmp)]
-    cli = load_fit_script().main(args)
+    cli = load_fit_script().main(tiny_args(tmp, tiny_data_dir, "--trainer.max_epochs", "40"))
     return cli, tmp
-
-
-def tiny_data_args(tmp):
-    from conftest import smooth_sequences
-
-    from datamodules import save_sequences
-
-    vision, motor, joints = smooth_sequences(3, 12, (24, 32))
-    path = save_sequences(tmp / "train.npz", vision=vision, motor=motor, joints=joints)
-    return ["--data.init_args.train_path", str(path)]
 
 
 def test_loss_falls_and_tags_are_in_the_event_file(tiny_run):
@@ -83,3 +72,23 @@ def test_saved_config_is_reusable(tiny_run):
     again = load_fit_script().main(["--config", str(saved), "--trainer.max_epochs", "1"])
     assert again.trainer.current_epoch == 1
     assert again.trainer.logger.log_dir != cli.trainer.logger.log_dir  # a new version, nothing overwritten
+
+
+def test_callbacks_and_trainer_test_log_their_tags(tiny_run):
+    cli, _ = tiny_run
+    acc = events(Path(cli.trainer.logger.log_dir))
+    scalars = set(acc.Tags()["scalars"])
+    expected = {f"val/gen/{m}" for m in ("vision_mse", "joint_rmse_deg", "mean_frame_mse")}
+    for layer in ("VS", "PS"):
+        expected |= {f"val/pca/{layer}/{m}" for m in ("explained_variance_pc1", "explained_variance_pc2",
+                                                      "silhouette")}
+    for condition in CONDITIONS:
+        for metric in METRICS:
+            expected |= {f"val/ers/{condition}/{metric}", f"test/{condition}/{metric}"}
+    assert expected <= scalars, sorted(expected - scalars)
+    images = set(acc.Tags()["images"])
+    assert {"val/gen/frames", "val/gen/joints", "val/pca/VS", "val/pca/PS"} <= images
+    for condition in CONDITIONS:  # trainer.test's returned metrics are finite numbers
+        for metric in ("vision_mse", "joint_rmse_deg", "recognition_acc"):
+            value = float(cli.trainer.callback_metrics[f"test/{condition}/{metric}"])
+            assert value == value and value >= 0, (condition, metric, value)

@@ -17,9 +17,13 @@ behind the image plane and never shows up in its view.
 Looks: a plain dark backdrop and floor, matte grey torso and head, bright upper
 arms and white forearms / hands, a headlight plus one directional light, no shadows
 or reflections, so the demonstrator's arms dominate the 64 x 48 grayscale image.
+Backdrop and floor are boxes (planes are drawn as grids) and curved geoms use a low
+tessellation: with software GL (llvmpipe) a frame then takes about 0.4 ms.
 
 ``MUJOCO_GL`` defaults to ``egl`` (headless); set it before importing this module
-to override (e.g. ``osmesa``). Create one :class:`FrameRenderer` per process and do
+to override (e.g. ``osmesa``). MuJoCo picks its GL backend when ``mujoco`` is first
+imported, so import this module (or set ``MUJOCO_GL``) before anything imports
+``mujoco``. Create one :class:`FrameRenderer` per process and do
 not fork after creating it (the GL context does not survive a fork).
 """
 
@@ -80,9 +84,9 @@ class SceneConfig:
     fovy: float = 36.0
     look_at_height: float = 0.42
     timestep: float = 0.002
-    demo_kp: float = 12.0
-    learner_kp: float = 6.0
-    dampratio: float = 1.6
+    demo_kp: float = 16.0
+    learner_kp: float = 8.0
+    dampratio: float = 1.3
     shoulder_kp_scale: float = 5.0
     joint_damping: float = 0.05
 
@@ -174,7 +178,7 @@ def build_scene_xml(cfg: SceneConfig | None = None) -> str:
   </option>
   <visual>
     <global offwidth="{off_w}" offheight="{off_h}"/>
-    <quality shadowsize="0" offsamples="0"/>
+    <quality shadowsize="0" offsamples="0" numslices="12" numstacks="8" numquads="1"/>
     <headlight ambient="0.45 0.45 0.45" diffuse="0.45 0.45 0.45" specular="0 0 0"/>
     <map znear="0.01"/>
   </visual>
@@ -199,9 +203,8 @@ def build_scene_xml(cfg: SceneConfig | None = None) -> str:
   <worldbody>
     <light name="key" directional="true" pos="0 0 3" dir="0 0.4 -1" diffuse="0.5 0.5 0.5"
            specular="0 0 0" castshadow="false"/>
-    <geom name="floor" type="plane" pos="0 0 0" size="4 4 0.1" material="floor"/>
-    <geom name="backdrop" type="plane" pos="0 {cfg.distance + 0.9:.6g} 1" size="4 2 0.1"
-          zaxis="0 -1 0" material="backdrop"/>
+    <geom name="floor" type="box" pos="0 0 -0.05" size="4 4 0.05" material="floor"/>
+    <geom name="backdrop" type="box" pos="0 {cfg.distance + 0.9:.6g} 1" size="4 0.05 2" material="backdrop"/>
     {_robot_xml("learner", (0.0, 0.0, 0.0), 0.0)}
     {_robot_xml("demo", (0.0, cfg.distance, 0.0), 180.0)}
     <camera name="{CAMERA}" pos="{_f(*eye)}" xyaxes="{xyaxes}" fovy="{cfg.fovy:.6g}"/>

@@ -1,0 +1,228 @@
+"""DataModule that simulates the paper's 16 visuo-proprioceptive primitives in MuJoCo and caches them."""
+
+from __future__ import annotations
+
+import json
+import logging
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+from datamodules.sequence_datamodule import SequenceDataModule
+from datamodules.sequences import DataFileError, load_sequences
+from datamodules.simulation.primitives import PrimitiveConfig
+
+log = logging.getLogger(__name__)
+
+
+def _simulate(config: dict, out_dir: str) -> dict[str, str]:
+    """Child-process entry point: simulate, release the GL context, return the paths."""
+    from datamodules.simulation.primitives import release_simulator, simulate_dataset
+
+    try:
+        return {k: str(v) for k, v in simulate_dataset(PrimitiveConfig(**config), out_dir).items()}
+    finally:
+        release_simulator()
+
+
+class PrimitivesDataModule(SequenceDataModule):
+    """The 16 MuJoCo hand-waving primitives (training) and the ERS test sequences.
+
+    ``prepare_data`` simulates once and caches under ``data_dir/<cache key>/``
+    (``train.npz``, ``test.npz`` and their JSON sidecars), where the key hashes every
+    generator setting and the scene. Changing a setting gives a new cache folder; an
+    existing valid cache loads in a fraction of a second. A cache file that is
+    missing, unreadable (truncated or corrupt), fails :func:`load_sequences`
+    validation, or whose sidecar does not match, is regenerated.
+
+    The training file (16 primitives) is also the validation file; the test file
+    holds the concatenated ERS sequences with per-step ``labels``. The generator
+    settings are those of :class:`~datamodules.simulation.primitives.PrimitiveConfig`.
+
+    Args:
+        data_dir: Root folder of the caches.
+        length: Steps after the home frame (``length + 1`` frames per primitive).
+        cycles: Waving cycles of the first arm.
+        delay: Steps between the first and the second arm's onset.
+        onset: Steps at home before the first arm starts.
+        rest: Steps at home at the end.
+        ramp: Waving envelope ramp (steps).
+        home_angle: Elbow angle of the home posture (degrees).
+        amplitude_full: Peak elbow excursion of "full" waving (degrees).
+        amplitude_half: Peak elbow excursion of "half" waving (degrees).
+        shoulder_angle: Shoulder abduction held throughout (degrees).
+        mapping: ``"mirror"`` or ``"anatomical"`` imitation mapping.
+        primitives: Subset of primitive names (e.g. for tiny tests); ``None``: all 16.
+        image_height: Frame height H.
+        image_width: Frame width W.
+        control_dt: Seconds per recorded step.
+        demo_kp: Demonstrator elbow servo stiffness.
+        learner_kp: Learner elbow servo stiffness.
+        dampratio: Servo damping relative to critical.
+        num_test_sequences: ERS test sequences (0: none, ``trainer.test`` unavailable).
+        test_segments: Primitives per test sequence.
+        noise_std: Noise on the test joints (degrees).
+        time_jitter: Time-warp std of the test segments (steps).
+        seed: Seed of the test permutation, warps and noise.
+        softmax_units: Softmax units per joint (S).
+        batch_size: Sequences per batch; ``None``: all in one batch.
+        codec_low: Lowest softmax reference angle (degrees).
+        codec_high: Highest softmax reference angle (degrees).
+        codec_width: Softmax width (degrees); ``None``: the reference spacing.
+        num_workers: DataLoader workers.
+        isolate_renderer: Simulate in a spawned child process, so this process never
+            holds a GL context and may fork DataLoader workers safely.
+    """
+
+    def __init__(
+        self,
+        data_dir: str = "data",
+        length: int = 80,
+        cycles: float = 3.0,
+        delay: int = 10,
+        onset: int = 2,
+        rest: int = 8,
+        ramp: int = 4,
+        home_angle: float = 60.0,
+        amplitude_full: float = 50.0,
+        amplitude_half: float = 25.0,
+        shoulder_angle: float = 85.0,
+        mapping: str = "mirror",
+        primitives: list[str] | None = None,
+        image_height: int = 48,
+        image_width: int = 64,
+        control_dt: float = 0.05,
+        demo_kp: float = 16.0,
+        learner_kp: float = 8.0,
+        dampratio: float = 1.3,
+        num_test_sequences: int = 4,
+        test_segments: int = 4,
+        noise_std: float = 2.0,
+        time_jitter: float = 2.0,
+        seed: int = 0,
+        softmax_units: int = 10,
+        batch_size: int | None = None,
+        codec_low: float = 0.0,
+        codec_high: float = 120.0,
+        codec_width: float | None = None,
+        num_workers: int = 0,
+        isolate_renderer: bool = True,
+    ) -> None:
+        super().__init__(None, None, None, batch_size, codec_low, codec_high, codec_width, num_workers)
+        self.config = PrimitiveConfig(
+            length=length,
+            cycles=cycles,
+            delay=delay,
+            onset=onset,
+            rest=rest,
+            ramp=ramp,
+            home_angle=home_angle,
+            amplitude_full=amplitude_full,
+            amplitude_half=amplitude_half,
+            shoulder_angle=shoulder_angle,
+            mapping=mapping,
+            primitives=primitives,
+            image_height=image_height,
+            image_width=image_width,
+            control_dt=control_dt,
+            demo_kp=demo_kp,
+            learner_kp=learner_kp,
+            dampratio=dampratio,
+            num_test_sequences=num_test_sequences,
+            test_segments=test_segments,
+            noise_std=noise_std,
+            time_jitter=time_jitter,
+            seed=seed,
+            codec_low=codec_low,
+            codec_high=codec_high,
+            codec_units=softmax_units,
+            codec_width=codec_width,
+        )
+        self.data_dir = Path(data_dir)
+        self.isolate_renderer = isolate_renderer
+        self.simulated = False  # True once this instance has (re)simulated the cache
+        self._cache_checked = False
+
+    # ----------------------------------------------------------------- cache
+    @property
+    def cache_key(self) -> str:
+        """Hash of the generator settings (the cache folder's name)."""
+        return self.config.cache_key()
+
+    @property
+    def cache_dir(self) -> Path:
+        """``data_dir/<cache key>``."""
+        return self.data_dir / self.cache_key
+
+    @property
+    def cache_files(self) -> dict[str, Path]:
+        """The cached ``.npz`` files by split (``train``, and ``test`` when test sequences are made)."""
+        splits = ("train", "test") if self.config.num_test_sequences > 0 else ("train",)
+        return {s: self.cache_dir / f"{s}.npz" for s in splits}
+
+    def cache_problem(self, validate: bool = True) -> str | None:
+        """Why the cache is not usable, or ``None`` if it is.
+
+        Args:
+            validate: Also load every file with :func:`load_sequences` (catches
+                truncated or corrupt files); otherwise only check that the files exist
+                and the sidecars match the settings.
+        """
+        key = self.cache_key
+        for split, path in self.cache_files.items():
+            side = path.with_suffix(".json")
+            if not path.is_file() or not side.is_file():
+                return f"{split} files missing in {self.cache_dir}"
+            try:
+                meta = json.loads(side.read_text())
+            except (OSError, ValueError) as e:
+                return f"{side}: unreadable sidecar ({e})"
+            if not isinstance(meta, dict) or meta.get("cache_key") != key:
+                return f"{side}: sidecar does not match the settings (cache key {key})"
+            if validate:
+                try:
+                    load_sequences(path)
+                except DataFileError as e:
+                    return str(e)
+        return None
+
+    def simulate(self) -> dict[str, Path]:
+        """(Re)simulate the data into the cache folder, unconditionally."""
+        log.info("simulating primitives into %s", self.cache_dir)
+        config, out = self.config.to_dict(), str(self.cache_dir)
+        if self.isolate_renderer:
+            ctx = multiprocessing.get_context("spawn")
+            with ProcessPoolExecutor(max_workers=1, mp_context=ctx) as pool:
+                paths = pool.submit(_simulate, config, out).result()
+        else:
+            from datamodules.simulation.primitives import simulate_dataset
+
+            paths = simulate_dataset(self.config, out)
+        self.simulated = True
+        self._cache_checked = True
+        return {k: Path(v) for k, v in paths.items()}
+
+    def ensure_cache(self, validate: bool = True) -> dict[str, Path]:
+        """Simulate unless a usable cache exists; return the cached file paths.
+
+        Args:
+            validate: Load and validate the cached files (see :meth:`cache_problem`).
+        """
+        problem = self.cache_problem(validate=validate)
+        if problem is not None:
+            if any(p.exists() for p in self.cache_files.values()):
+                log.warning("regenerating the primitives cache: %s", problem)
+            self.simulate()
+        self._cache_checked = True
+        return self.cache_files
+
+    # ----------------------------------------------------------------- hooks
+    def prepare_data(self) -> None:
+        """Simulate once and cache (validating an existing cache, regenerating a bad one)."""
+        self.ensure_cache(validate=True)
+
+    def _paths(self) -> None:
+        files = self.cache_files if self._cache_checked else self.ensure_cache(validate=False)
+        self.train_path = str(files["train"])
+        self.val_path = str(files["train"])
+        self.test_path = str(files["test"]) if "test" in files else None
