@@ -50,8 +50,8 @@ class ERSEvaluation(L.Callback):
         test = first_batch(dm.test_dataloader(), pl_module.device)
         test = {k: v[: self.num_sequences] for k, v in test.items()}
         with torch.inference_mode(False):
-            target = recognition_target(pl_module.network, first_batch(dm.train_dataloader(), pl_module.device),
-                                        dm.sequence_info["gesture"])
+            train = {k: v.clone().to(pl_module.device) for k, v in dm.training_batch().items()}
+            target = recognition_target(pl_module.network, train, dm.sequence_info["gesture"])
             scores, _ = experiment2_scores(pl_module.network, pl_module.codec, test, self.config, target,
                                            self.conditions, self.steps)
         for condition, metrics in scores.items():

@@ -76,9 +76,9 @@ class InitialStatePCA(L.Callback):
             states = pl_module.network.initial_states[layer].detach()[:n].flatten(1).cpu().double().numpy()
             result = initial_state_pca(states, info["gesture"])
             ev = result["explained_variance"]
-            pl_module.log(f"val/pca/{layer}/explained_variance_pc1", float(ev[0]))
-            pl_module.log(f"val/pca/{layer}/explained_variance_pc2", float(ev[1]))
-            pl_module.log(f"val/pca/{layer}/silhouette", result["silhouette"])
+            pl_module.log(f"val/pca/{layer}/explained_variance_pc1", float(ev[0]), sync_dist=True)
+            pl_module.log(f"val/pca/{layer}/explained_variance_pc2", float(ev[1]), sync_dist=True)
+            pl_module.log(f"val/pca/{layer}/silhouette", result["silhouette"], sync_dist=True)
             if trainer.is_global_zero:
                 for writer in figure_writers(trainer):
                     fig = pca_figure(result, info["names"], info["gesture"], f"initial states of {layer}")

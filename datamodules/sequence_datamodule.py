@@ -129,6 +129,11 @@ class SequenceDataModule(L.LightningDataModule):
         names = d.names or [f"seq{i}" for i in range(d.num_sequences)]
         return {"names": names, "gesture": d.gesture or ["?"] * d.num_sequences}
 
+    def training_batch(self) -> dict[str, torch.Tensor]:
+        """Every training sequence in one batch, whatever the sampler or process (for references)."""
+        ds = SequenceDataset(self.train_data, self.codec)
+        return next(iter(DataLoader(ds, batch_size=len(ds), shuffle=False)))
+
     # ----------------------------------------------------------------- loaders
     def _load_like_train(self, path: str | Path) -> SequenceData:
         t = self.train_data

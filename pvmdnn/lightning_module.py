@@ -169,10 +169,10 @@ class PVMDNNModule(L.LightningModule):
     def on_test_start(self) -> None:
         self._recognition = None
         dm = getattr(self.trainer, "datamodule", None)
-        if dm is None or not hasattr(dm, "sequence_info"):
+        if dm is None or not hasattr(dm, "training_batch"):
             return  # no training sequences to recognise: recognition scores are NaN
         with torch.inference_mode(False):
-            train = {k: v.clone().to(self.device) for k, v in next(iter(dm.train_dataloader())).items()}
+            train = {k: v.clone().to(self.device) for k, v in dm.training_batch().items()}
             self._recognition = recognition_target(self.network, train, dm.sequence_info["gesture"])
 
     def test_step(self, batch: dict[str, Tensor], batch_idx: int) -> None:

@@ -128,7 +128,7 @@ def main(argv: list[str] | None = None) -> dict:
     ds = SequenceDataset(data, codec)
     batch = {k: v.unsqueeze(0) for k, v in ds[opts.sequence].items()}
     config = ERSConfig(window=opts.window, iterations=opts.iterations, lr=opts.lr)
-    train = next(iter(dm.train_dataloader()))
+    train = dm.training_batch()
     target = recognition_target(net, train, dm.sequence_info["gesture"], layers=("VS", "PS"))
     steps = opts.steps or batch["vision"].shape[1] - 1
     start = time.perf_counter()

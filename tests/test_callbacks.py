@@ -1,0 +1,55 @@
+"""Callback pieces: the PCA of initial states and when callbacks run."""
+
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from callbacks import ERSEvaluation, GenerationCheck, InitialStatePCA
+from callbacks._common import due
+from callbacks.initial_state_pca import initial_state_pca, pca_figure
+
+
+def test_pca_has_one_point_per_primitive_and_scores_separated_gestures():
+    rng = np.random.default_rng(0)
+    gestures = ["left"] * 6 + ["right"] * 6 + ["both"] * 4
+    centres = {"left": [5, 0, 0, 0], "right": [-5, 0, 0, 0], "both": [0, 5, 0, 0]}
+    states = np.array([centres[g] for g in gestures], float) + rng.normal(0, 0.1, (16, 4))
+    result = initial_state_pca(states, gestures)
+    assert result["points"].shape == (16, 2)
+    assert result["explained_variance"].sum() > 0.95
+    assert result["silhouette"] > 0.9
+    mixed = initial_state_pca(rng.normal(size=(16, 4)), gestures)
+    assert mixed["silhouette"] < 0.3
+    fig = pca_figure(result, [f"p{i}" for i in range(16)], gestures, "VS")
+    assert len(fig.axes[0].collections) == 3  # one scatter per gesture type
+
+
+def test_pca_silhouette_is_nan_when_undefined():
+    assert math.isnan(initial_state_pca(np.eye(3), ["left", "left", "left"])["silhouette"])
+    assert initial_state_pca(np.ones((2, 5)), ["a", "b"])["points"].shape == (2, 2)
+
+
+def test_callbacks_skip_the_sanity_check_and_follow_their_period():
+    trainer = SimpleNamespace(sanity_checking=True, current_epoch=0)
+    assert not due(trainer, 1)
+    trainer.sanity_checking = False
+    assert due(trainer, 1)
+    assert [due(SimpleNamespace(sanity_checking=False, current_epoch=e), 3) for e in range(6)] == [
+        False, False, True, False, False, True]
+
+
+@pytest.mark.parametrize("cls", [GenerationCheck, InitialStatePCA, ERSEvaluation])
+def test_bad_period_is_refused(cls):
+    with pytest.raises(ValueError, match="every_n_epochs"):
+        cls(every_n_epochs=0)
+
+
+def test_ers_evaluation_checks_its_ers_settings():
+    with pytest.raises(ValueError, match="window"):
+        ERSEvaluation(window=0)
+    with pytest.raises(ValueError, match="num_sequences"):
+        ERSEvaluation(num_sequences=0)
