@@ -198,6 +198,13 @@ class PVMDNNModule(L.LightningModule):
                     f"{self.global_step}; stopping (the last good checkpoint is kept)."
                 )
 
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """Never write a checkpoint of a broken model (the previous ones stay as they are)."""
+        bad = [k for k, v in checkpoint["state_dict"].items() if v.is_floating_point() and not torch.isfinite(v).all()]
+        if bad:
+            raise NonFiniteLossError(f"refusing to save a checkpoint at epoch {self.current_epoch}: non-finite values "
+                                     f"in {bad[:5]}; the last good checkpoints are kept")
+
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         """Refuse a checkpoint of a model with other sizes, naming what differs."""
         saved = checkpoint.get("hyper_parameters", {})
