@@ -25,6 +25,12 @@ trainer:
         every_n_epochs: 1
         save_on_train_epoch_end: true
         filename: "best-{epoch}"
+    - class_path: callbacks.GenerationCheck      # Experiment 1 on every validation epoch
+      init_args: {every_n_epochs: 1}
+    - class_path: callbacks.InitialStatePCA      # Fig. 2c: PCA of the learned V_S / P_S initial states
+      init_args: {every_n_epochs: 1}
+    - class_path: callbacks.ERSEvaluation        # a cheap Experiment 2 under val/ers/...
+      init_args: {every_n_epochs: 2, num_sequences: 1, steps: 60, window: 10, iterations: 5}
 model:
   class_path: pvmdnn.lightning_module.PVMDNNModule
   init_args:

@@ -19,12 +19,26 @@ class ParseOnlyCLI(PVMDNNCLI):
 
 def test_configs_exist():
     names = {p.name for p in CONFIGS}
-    assert {"tiny.yaml"} <= names
+    assert {"tiny.yaml", "quick.yaml", "paper.yaml", "ddp.yaml"} <= names
+
+
+def test_ddp_overlay_sets_the_distributed_keys():
+    cli = ParseOnlyCLI(args=["--config", str(ROOT / "configs" / "paper.yaml"), "--config",
+                             str(ROOT / "configs" / "ddp.yaml")])
+    assert cli.config.trainer.strategy == "ddp" and cli.config.trainer.num_nodes == 1
+    assert cli.config.trainer.max_epochs == 40000  # the base config is kept
+
+
+def is_overlay(path) -> bool:
+    """Overlays (no model or data of their own) go after a full config, e.g. configs/ddp.yaml."""
+    text = path.read_text()
+    return "\nmodel:" not in text and "\ndata:" not in text
 
 
 @pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.name)
 def test_config_parses(path):
-    cli = ParseOnlyCLI(args=["--config", str(path)])
+    base = ["--config", str(ROOT / "configs" / "paper.yaml")] if is_overlay(path) else []
+    cli = ParseOnlyCLI(args=[*base, "--config", str(path)])
     cfg = cli.config
     assert cfg.model.class_path.endswith("PVMDNNModule")
     assert cfg.data.class_path.startswith("datamodules.")
