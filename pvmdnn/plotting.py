@@ -88,3 +88,79 @@ def write_gif(path: str | Path, frames: np.ndarray | torch.Tensor, scale: int = 
     path.parent.mkdir(parents=True, exist_ok=True)
     images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
     return path
+
+
+def ers_figure(obs: dict, result, codec, error: np.ndarray, title: str, n_frames: int = 10):
+    """Fig. 3 analogue: observed vs. predicted frames over time, joint trajectories, prediction error.
+
+    Args:
+        obs: Batch of one sequence: ``vision`` (1, L, H, W), ``joints`` (1, L, D).
+        result: An :class:`~pvmdnn.ers.ERSResult` of that sequence (entry t predicts frame t+1).
+        codec: Decodes the predicted softmax codes to degrees.
+        error: Prediction error per step, (T',).
+        title: Figure title.
+        n_frames: Frames shown.
+    """
+    t_max = result.vision.shape[1]
+    idx = np.linspace(0, t_max - 1, n_frames).round().astype(int)
+    fig = plt.figure(figsize=(1.3 * n_frames, 6.5))
+    grid = fig.add_gridspec(4, n_frames, height_ratios=[1, 1, 1.3, 1])
+    for j, t in enumerate(idx):
+        for row, (img, name) in enumerate(((obs["vision"][0, t + 1], "observed"), (result.vision[0, t], "predicted"))):
+            ax = fig.add_subplot(grid[row, j])
+            ax.imshow(img.numpy(), cmap="gray", vmin=-1, vmax=1)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if j == 0:
+                ax.set_ylabel(name, fontsize=8)
+            if row == 0:
+                ax.set_title(f"t={t + 1}", fontsize=7)
+    ax = fig.add_subplot(grid[2, :])
+    pred = codec.decode(result.motor[0])
+    for d in range(pred.shape[-1]):
+        (line,) = ax.plot(np.arange(1, t_max + 1), obs["joints"][0, 1 : t_max + 1, d], label=f"joint {d} observed")
+        ax.plot(np.arange(1, t_max + 1), pred[:, d], "--", color=line.get_color(), label=f"joint {d} predicted")
+    ax.set_ylabel("angle (deg)")
+    ax.legend(fontsize=6, ncol=4)
+    ax = fig.add_subplot(grid[3, :])
+    ax.plot(np.arange(1, t_max + 1), error)
+    ax.set_ylabel("PE per step")
+    ax.set_xlabel("time step")
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+def representation_pca_figure(
+    train_acts: dict, test_acts: dict, train_names: list[str], labels: np.ndarray, title: str
+):
+    """Fig. 4 analogue: PCA of layer activations, training closed loop (solid) vs. ERS (dashed).
+
+    Args:
+        train_acts: layer -> (N, T, ...) closed-loop activations of the training primitives.
+        test_acts: layer -> (1, T', ...) activations during ERS.
+        train_names: Primitive names (legend).
+        labels: True primitive label of each ERS step, (T',).
+        title: Figure title.
+    """
+    from sklearn.decomposition import PCA
+
+    layers = [k for k in ("VS", "PS", "PF") if k in train_acts]
+    fig, axes = plt.subplots(1, len(layers), figsize=(4.5 * len(layers), 4), squeeze=False)
+    used = sorted(set(labels[labels >= 0].tolist()))
+    for ax, layer in zip(axes[0], layers, strict=True):
+        train = train_acts[layer].flatten(2).numpy()  # (N, T, F)
+        pca = PCA(2).fit(train.reshape(-1, train.shape[-1]))
+        test = pca.transform(test_acts[layer][0].flatten(1).numpy())  # (T', 2)
+        for c, p in enumerate(used):
+            tr = pca.transform(train[p])
+            ax.plot(tr[:, 0], tr[:, 1], "-", color=f"C{c % 10}", label=train_names[p])
+            sel = np.where(labels[: len(test)] == p)[0]
+            ax.plot(test[sel, 0], test[sel, 1], "--", color=f"C{c % 10}")
+        ax.set_title(f"{layer}: training (solid) vs ERS (dashed)", fontsize=9)
+        ax.set_xlabel("PC1")
+        ax.set_ylabel("PC2")
+    axes[0, 0].legend(fontsize=6)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    return fig

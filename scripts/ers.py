@@ -19,7 +19,6 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from datamodules.sequence_datamodule import SequenceDataset  # noqa: E402
@@ -27,7 +26,7 @@ from datamodules.sequences import load_sequences  # noqa: E402
 from pvmdnn.cli import PVMDNNCLI  # noqa: E402
 from pvmdnn.ers import ERSConfig  # noqa: E402
 from pvmdnn.evaluation import CONDITIONS, experiment2_scores, recognition_target  # noqa: E402
-from pvmdnn.plotting import plt, write_gif  # noqa: E402
+from pvmdnn.plotting import ers_figure, representation_pca_figure, write_gif  # noqa: E402
 
 
 def parse(argv: list[str] | None) -> tuple[argparse.Namespace, list[str]]:
@@ -51,63 +50,6 @@ def load_checkpoint(model: torch.nn.Module, path: str) -> None:
         model.load_state_dict(state)
     except RuntimeError as e:
         raise SystemExit(f"--ckpt_path {path} does not fit the model of this config: {e}") from e
-
-
-def fig3(obs: dict, result, codec, error: np.ndarray, title: str, n_frames: int = 10):
-    """Observed vs. predicted frames over time, joint trajectories and prediction error."""
-    t_max = result.vision.shape[1]
-    idx = np.linspace(0, t_max - 1, n_frames).round().astype(int)
-    fig = plt.figure(figsize=(1.3 * n_frames, 6.5))
-    grid = fig.add_gridspec(4, n_frames, height_ratios=[1, 1, 1.3, 1])
-    for j, t in enumerate(idx):
-        for row, (img, name) in enumerate(((obs["vision"][0, t + 1], "observed"), (result.vision[0, t], "predicted"))):
-            ax = fig.add_subplot(grid[row, j])
-            ax.imshow(img.numpy(), cmap="gray", vmin=-1, vmax=1)
-            ax.set_xticks([])
-            ax.set_yticks([])
-            if j == 0:
-                ax.set_ylabel(name, fontsize=8)
-            if row == 0:
-                ax.set_title(f"t={t + 1}", fontsize=7)
-    ax = fig.add_subplot(grid[2, :])
-    pred = codec.decode(result.motor[0])
-    for d in range(pred.shape[-1]):
-        (line,) = ax.plot(np.arange(1, t_max + 1), obs["joints"][0, 1 : t_max + 1, d], label=f"joint {d} observed")
-        ax.plot(np.arange(1, t_max + 1), pred[:, d], "--", color=line.get_color(), label=f"joint {d} predicted")
-    ax.set_ylabel("angle (deg)")
-    ax.legend(fontsize=6, ncol=4)
-    ax = fig.add_subplot(grid[3, :])
-    ax.plot(np.arange(1, t_max + 1), error)
-    ax.set_ylabel("PE per step")
-    ax.set_xlabel("time step")
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    return fig
-
-
-def fig4(train_acts: dict, test_acts: dict, train_names: list[str], labels: np.ndarray, title: str):
-    """PCA of layer activations: training closed loop (solid) vs. ERS (dashed), per layer."""
-    from sklearn.decomposition import PCA
-
-    layers = [k for k in ("VS", "PS", "PF") if k in train_acts]
-    fig, axes = plt.subplots(1, len(layers), figsize=(4.5 * len(layers), 4), squeeze=False)
-    used = sorted(set(labels[labels >= 0].tolist()))
-    for ax, layer in zip(axes[0], layers, strict=True):
-        train = train_acts[layer].flatten(2).numpy()  # (N, T, F)
-        pca = PCA(2).fit(train.reshape(-1, train.shape[-1]))
-        test = pca.transform(test_acts[layer][0].flatten(1).numpy())  # (T', 2)
-        for c, p in enumerate(used):
-            tr = pca.transform(train[p])
-            ax.plot(tr[:, 0], tr[:, 1], "-", color=f"C{c % 10}", label=train_names[p])
-            sel = np.where(labels[: len(test)] == p)[0]
-            ax.plot(test[sel, 0], test[sel, 1], "--", color=f"C{c % 10}")
-        ax.set_title(f"{layer}: training (solid) vs ERS (dashed)", fontsize=9)
-        ax.set_xlabel("PC1")
-        ax.set_ylabel("PC2")
-    axes[0, 0].legend(fontsize=6)
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    return fig
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -139,21 +81,33 @@ def main(argv: list[str] | None = None) -> dict:
             print(f"  step {t + 1}/{total}  window error {float(err.mean()):.4g}  ({rate:.2f} s/step)", flush=True)
 
     print(f"{opts.condition}: {steps} steps, W={config.window}, {config.iterations} iterations, lr {config.lr}")
-    scores, results = experiment2_scores(net, codec, batch, config, target, [opts.condition], steps, progress,
-                                         record=("PF",))
+    scores, results = experiment2_scores(
+        net, codec, batch, config, target, [opts.condition], steps, progress, record=("PF",)
+    )
     result = results[opts.condition]
     for name, value in scores[opts.condition].items():
         print(f"  {name}: {value:.4f}")
     out = Path(opts.out)
     out.mkdir(parents=True, exist_ok=True)
     err = (result.vision_error if CONDITIONS[opts.condition][1] == "vision" else result.motor_error)[0].numpy()
-    fig3(batch, result, codec, err, f"{opts.condition} on sequence {opts.sequence}").savefig(
-        out / f"fig3_{opts.condition}.png", dpi=110)
+    ers_figure(batch, result, codec, err, f"{opts.condition} on sequence {opts.sequence}").savefig(
+        out / f"fig3_{opts.condition}.png", dpi=110
+    )
     with torch.no_grad():
-        train_roll = net.imagine(net.learned_initial_internal(train["idxd"]), train["vision"][:, 0],
-                                 train["motor"][:, 0], train["vision"].shape[1] - 1, record=("VS", "PS", "PF"))
-    fig4(train_roll.activations, result.activations, dm.sequence_info["names"], batch["labels"][0].numpy(),
-         f"{opts.condition}: internal representations").savefig(out / f"fig4_{opts.condition}.png", dpi=110)
+        train_roll = net.imagine(
+            net.learned_initial_internal(train["idxd"]),
+            train["vision"][:, 0],
+            train["motor"][:, 0],
+            train["vision"].shape[1] - 1,
+            record=("VS", "PS", "PF"),
+        )
+    representation_pca_figure(
+        train_roll.activations,
+        result.activations,
+        dm.sequence_info["names"],
+        batch["labels"][0].numpy(),
+        f"{opts.condition}: internal representations",
+    ).savefig(out / f"fig4_{opts.condition}.png", dpi=110)
     side = torch.cat([batch["vision"][0, 1 : steps + 1], result.vision[0, :steps]], dim=-1)
     write_gif(out / f"{opts.condition}.gif", side)
     print(f"wrote {out}/fig3_{opts.condition}.png, fig4_{opts.condition}.png, {opts.condition}.gif")

@@ -1,0 +1,167 @@
+"""Reproduce the paper's experiments from a trained run and write ``docs/results.md`` with figures.
+
+    python scripts/report.py --run runs/quick/version_0 [--ckpt best|last|PATH] [--out docs] \
+        [--window 30 --iterations 50 --lr 0.1] [--steps N] [--fit_seconds S]
+
+Experiment 1: closed-loop generation from every primitive's learned initial state (vision MSE
+per pixel against a mean-frame predictor, joint RMSE), Fig. 2b (generated vs. recorded joints
+and frames) and Fig. 2c (PCA of the V_S / P_S initial states with the gesture types' silhouette).
+Experiment 2: ERS minimising the visual / proprioceptive error against visual / proprioceptive
+entrainment on the simulated ERS test sequences, with cross-modal recall and recognition
+scores, Fig. 3 and Fig. 4 analogues. Every number is written to ``<out>/results.json`` too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import torch  # noqa: E402
+
+from callbacks.initial_state_pca import initial_state_pca, pca_figure  # noqa: E402
+from pvmdnn.cli import PVMDNNCLI  # noqa: E402
+from pvmdnn.ers import ERSConfig  # noqa: E402
+from pvmdnn.evaluation import CONDITIONS, experiment2_scores, generation_scores, recognition_target  # noqa: E402
+from pvmdnn.plotting import ers_figure, frame_grid, joint_figure, plt, representation_pca_figure  # noqa: E402
+
+
+def find_checkpoint(run: Path, which: str) -> Path:
+    if which not in ("best", "last"):
+        return Path(which)
+    ckpts = run / "checkpoints"
+    found = sorted(ckpts.glob("best-*.ckpt")) if which == "best" else [ckpts / "last.ckpt"]
+    if not found or not found[-1].is_file():
+        raise SystemExit(f"no {which} checkpoint in {ckpts}")
+    return found[-1]
+
+
+def table(rows: dict[str, dict[str, float]], columns: list[str]) -> str:
+    out = ["| | " + " | ".join(columns) + " |", "|---|" + "---|" * len(columns)]
+    for name, values in rows.items():
+        out.append(f"| {name} | " + " | ".join(f"{values.get(c, float('nan')):.4g}" for c in columns) + " |")
+    return "\n".join(out)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--run", required=True, help="a run folder of scripts/fit.py (with config.yaml)")
+    p.add_argument("--ckpt", default="best")
+    p.add_argument("--out", default="docs")
+    p.add_argument("--window", type=int, default=30)
+    p.add_argument("--iterations", type=int, default=50)
+    p.add_argument("--lr", type=float, default=0.1)
+    p.add_argument("--steps", type=int, default=None, help="ERS steps per test sequence (default: all)")
+    p.add_argument("--fit_seconds", type=float, default=None, help="wall time of the fit, for the report")
+    opts = p.parse_args(argv)
+    run = Path(opts.run)
+    ckpt = find_checkpoint(run, opts.ckpt)
+    out = Path(opts.out)
+    out.mkdir(parents=True, exist_ok=True)
+    cli = PVMDNNCLI(
+        args=["--config", str(run / "config.yaml"), "--test_after_fit", "false", "--trainer.logger", "false"]
+    )
+    state = torch.load(ckpt, map_location="cpu", weights_only=False)
+    cli.model.load_state_dict(state["state_dict"])
+    model, dm = cli.model.eval(), cli.datamodule
+    net, codec = model.network, model.codec
+    info = dm.sequence_info
+    results: dict = {"checkpoint": str(ckpt), "epoch": int(state["epoch"]) + 1}
+
+    # ---------------------------------------------------------------- Experiment 1
+    train = dm.training_batch()
+    gen, rollout = generation_scores(net, codec, train)
+    results["experiment1"] = gen
+    sel = list(range(0, len(info["names"]), max(1, len(info["names"]) // 4)))[:4]
+    joint_figure(train["joints"][sel, 1:], codec.decode(rollout.motor[sel]), [info["names"][i] for i in sel]).savefig(
+        out / "fig2b_joints.png", dpi=110
+    )
+    grid = frame_grid(train["vision"][sel, 1:], rollout.vision[sel], num_frames=10)[0].numpy()
+    fig = plt.figure(figsize=(10, 1.2 * 2 * len(sel)))
+    plt.imshow(grid, cmap="gray", vmin=0, vmax=1)
+    plt.axis("off")
+    plt.title(
+        "recorded (upper) vs. generated in closed loop (lower) rows: " + ", ".join(info["names"][i] for i in sel),
+        fontsize=8,
+    )
+    fig.savefig(out / "fig2b_frames.png", dpi=110, bbox_inches="tight")
+    results["pca"] = {}
+    for layer in ("VS", "PS"):
+        states = net.initial_states[layer].detach()[: len(info["names"])].flatten(1).double().numpy()
+        pca = initial_state_pca(states, info["gesture"])
+        results["pca"][layer] = {
+            "silhouette": pca["silhouette"],
+            "explained_variance": [float(x) for x in pca["explained_variance"]],
+        }
+        pca_figure(pca, info["names"], info["gesture"], f"initial states of {layer}").savefig(
+            out / f"fig2c_pca_{layer}.png", dpi=110
+        )
+
+    # ---------------------------------------------------------------- Experiment 2
+    dm.setup("test")
+    test = next(iter(dm.test_dataloader()))
+    config = ERSConfig(window=opts.window, iterations=opts.iterations, lr=opts.lr)
+    target = recognition_target(net, train, info["gesture"])
+    start = time.perf_counter()
+
+    def progress(t: int, total: int, err: torch.Tensor) -> None:
+        if t % 20 == 0 or t == total - 1:
+            print(f"  ERS step {t + 1}/{total}, {time.perf_counter() - start:.0f} s", flush=True)
+
+    scores, res = experiment2_scores(
+        net, codec, test, config, target, list(CONDITIONS), opts.steps, progress, record=("PF",)
+    )
+    results["experiment2"] = scores
+    results["ers"] = {
+        "window": config.window,
+        "iterations": config.iterations,
+        "lr": config.lr,
+        "steps": opts.steps,
+        "seconds": time.perf_counter() - start,
+        "test_sequences": int(test["vision"].shape[0]),
+    }
+    one = {k: v[:1] for k, v in test.items()}
+    for condition in ("ers_vision", "ers_motor"):
+        r = res[condition].select(slice(0, 1))
+        err = (r.vision_error if condition == "ers_vision" else r.motor_error)[0].numpy()
+        ers_figure(one, r, codec, err, f"{condition} on test sequence 0").savefig(
+            out / f"fig3_{condition}.png", dpi=100
+        )
+    with torch.no_grad():
+        tr = net.imagine(
+            net.learned_initial_internal(train["idxd"]),
+            train["vision"][:, 0],
+            train["motor"][:, 0],
+            train["vision"].shape[1] - 1,
+            record=("VS", "PS", "PF"),
+        )
+    representation_pca_figure(
+        tr.activations,
+        res["ers_vision"].select(slice(0, 1)).activations,
+        info["names"],
+        one["labels"][0].numpy(),
+        "visual PE minimisation",
+    ).savefig(out / "fig4_ers_vision.png", dpi=100)
+
+    results["machine"] = {
+        "platform": platform.platform(),
+        "processor": platform.processor(),
+        "cpus": os.cpu_count(),
+        "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+    }
+    results["fit_seconds"] = opts.fit_seconds
+    (out / "results.json").write_text(json.dumps(results, indent=2))
+    print(table(scores, ["vision_mse", "joint_rmse_deg", "recognition_acc", "gesture_type_acc"]))
+    print(json.dumps({"experiment1": gen, "pca": results["pca"]}, indent=2))
+    return results
+
+
+if __name__ == "__main__":
+    main()
