@@ -49,6 +49,71 @@ def table(rows: dict[str, dict[str, float]], columns: list[str]) -> str:
     return "\n".join(out)
 
 
+def write_markdown(path: Path, r: dict, argv: list[str]) -> None:
+    """The report: every number below comes from ``results.json`` of the same command."""
+    e1, e2, ers = r["experiment1"], r["experiment2"], r["ers"]
+    ratio = e1["vision_mse"] / e1["mean_frame_mse"]
+    cols = ["vision_mse", "joint_rmse_deg", "recognition_acc", "gesture_type_acc"]
+    fit = f"{r['fit_seconds'] / 60:.1f} min" if r.get("fit_seconds") else "not given"
+    lines = [
+        "# Results",
+        "",
+        f"Checkpoint `{r['checkpoint']}` (after {r['epoch']} epochs; fit wall time {fit}).",
+        f"Machine: {r['machine']['platform']}, {r['machine']['cpus']} CPUs, torch {r['machine']['torch']}, "
+        f"{r['machine']['threads']} thread(s).",
+        "",
+        "Regenerate this page with:",
+        "",
+        "```bash",
+        "python scripts/report.py " + " ".join(argv),
+        "```",
+        "",
+        "## Experiment 1: closed-loop generation from the learned initial states",
+        "",
+        "| vision MSE / pixel | mean-frame predictor MSE | ratio | joint RMSE (deg) |",
+        "|---|---|---|---|",
+        f"| {e1['vision_mse']:.4g} | {e1['mean_frame_mse']:.4g} | {ratio:.3f} | {e1['joint_rmse_deg']:.3g} |",
+        "",
+        "![generated joints](fig2b_joints.png)",
+        "",
+        "![generated frames](fig2b_frames.png)",
+        "",
+        "PCA of the learned initial states (Fig. 2c); silhouette of the three gesture types in the PC1-PC2 plane:",
+        "",
+        "| layer | silhouette | explained variance PC1, PC2 |",
+        "|---|---|---|",
+    ]
+    for layer, v in r["pca"].items():
+        ev = ", ".join(f"{x:.2f}" for x in v["explained_variance"])
+        lines.append(f"| {layer} | {v['silhouette']:.3f} | {ev} |")
+    lines += [
+        "",
+        "![PCA V_S](fig2c_pca_VS.png) ![PCA P_S](fig2c_pca_PS.png)",
+        "",
+        "## Experiment 2: ERS vs. sensory entrainment on the ERS test sequences",
+        "",
+        f"{ers['test_sequences']} test sequences, W={ers['window']}, {ers['iterations']} iterations, lr {ers['lr']}, "
+        f"steps per sequence: {ers['steps'] or 'all'}; ERS + entrainment took {ers['seconds'] / 60:.1f} min.",
+        "Chance level of recognition: 1/16 = 0.0625 (gesture type: 1/3).",
+        "",
+        table(e2, cols),
+        "",
+        "Cross-modal recall: ERS on vision predicts the joints it never sees "
+        f"(joint RMSE {e2['ers_vision']['joint_rmse_deg']:.3g} vs. {e2['entrain_vision']['joint_rmse_deg']:.3g} "
+        "for visual entrainment); ERS on proprioception imagines the frames "
+        f"(vision MSE {e2['ers_motor']['vision_mse']:.4g} vs. {e2['entrain_motor']['vision_mse']:.4g} "
+        "for proprioceptive entrainment).",
+        "",
+        "![ERS vision](fig3_ers_vision.png)",
+        "",
+        "![ERS motor](fig3_ers_motor.png)",
+        "",
+        "![PCA during ERS](fig4_ers_vision.png)",
+        "",
+    ]
+    path.write_text("\n".join(lines))
+
+
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--run", required=True, help="a run folder of scripts/fit.py (with config.yaml)")
@@ -158,6 +223,7 @@ def main(argv: list[str] | None = None) -> dict:
     }
     results["fit_seconds"] = opts.fit_seconds
     (out / "results.json").write_text(json.dumps(results, indent=2))
+    write_markdown(out / "results.md", results, argv if argv is not None else sys.argv[1:])
     print(table(scores, ["vision_mse", "joint_rmse_deg", "recognition_acc", "gesture_type_acc"]))
     print(json.dumps({"experiment1": gen, "pca": results["pca"]}, indent=2))
     return results
