@@ -1,0 +1,61 @@
+"""The user-facing scripts on a tiny trained run: test.py, ers.py, report.py."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+from conftest import ROOT, tiny_args
+from PIL import Image
+
+from pvmdnn.evaluation import CONDITIONS
+
+
+def script(name: str):
+    spec = importlib.util.spec_from_file_location(f"script_{name}", ROOT / "scripts" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory, tiny_data_dir) -> Path:
+    tmp = tmp_path_factory.mktemp("scripts")
+    cli = script("fit").main(tiny_args(tmp, tiny_data_dir, "--trainer.max_epochs", "3", "--test_after_fit", "false"))
+    return Path(cli.trainer.logger.log_dir)
+
+
+def test_test_script_prints_a_table_of_all_conditions(run_dir, capsys):
+    metrics = script("test").main(["--config", str(run_dir / "config.yaml"), "--ckpt_path",
+                                   str(run_dir / "checkpoints" / "last.ckpt")])
+    out = capsys.readouterr().out
+    for condition in CONDITIONS:
+        assert condition in out
+        assert f"test/{condition}/joint_rmse_deg" in metrics
+    with pytest.raises(SystemExit, match="no such checkpoint"):
+        script("test").main(["--config", str(run_dir / "config.yaml"), "--ckpt_path", str(run_dir / "nope.ckpt")])
+
+
+def test_ers_script_writes_figures_and_a_gif(run_dir, tmp_path, capsys):
+    scores = script("ers").main(["--config", str(run_dir / "config.yaml"), "--ckpt_path",
+                                 str(run_dir / "checkpoints" / "last.ckpt"), "--window", "4", "--iterations", "2",
+                                 "--steps", "12", "--out", str(tmp_path)])
+    assert set(scores) == {"vision_mse", "joint_rmse_deg", "recognition_acc", "gesture_type_acc"}
+    assert "step 12/12" in capsys.readouterr().out  # progress
+    for name in ("fig3_ers_vision.png", "fig4_ers_vision.png"):
+        assert Image.open(tmp_path / name).size[0] > 300
+    gif = Image.open(tmp_path / "ers_vision.gif")
+    assert gif.n_frames > 1 and gif.size[0] == 2 * gif.size[1] * 32 // 24  # observed | predicted
+
+
+def test_report_script_writes_results_and_figures(run_dir, tmp_path):
+    script("report").main(["--run", str(run_dir), "--ckpt", "last", "--out", str(tmp_path), "--window", "4",
+                           "--iterations", "2", "--steps", "10"])
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert set(results["experiment2"]) == set(CONDITIONS)
+    assert results["experiment1"]["mean_frame_mse"] > 0
+    md = (tmp_path / "results.md").read_text()
+    for fig in ("fig2b_joints.png", "fig2c_pca_VS.png", "fig3_ers_vision.png", "fig4_ers_vision.png"):
+        assert fig in md and (tmp_path / fig).is_file()
