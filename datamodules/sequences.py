@@ -19,13 +19,14 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from pvmdnn.atomic import atomic_open
 
 REQUIRED_KEYS = ("vision", "motor")
 RANKS = {"vision": 4, "motor": 4, "idxd": 1, "joints": 3, "names": 1, "gesture": 1, "labels": 2}
@@ -178,17 +179,8 @@ def save_sequences(path: str | os.PathLike, sidecar: dict[str, Any] | None = Non
     writer leaves either the old file or none, never a half file.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_open(path, "wb") as f:
+        np.savez(f, **arrays)
     if sidecar is not None:
         write_json_atomic(path.with_suffix(".json"), sidecar)
     return path
@@ -197,12 +189,6 @@ def save_sequences(path: str | os.PathLike, sidecar: dict[str, Any] | None = Non
 def write_json_atomic(path: str | os.PathLike, obj: Any) -> Path:
     """Write JSON atomically (temporary file, then rename)."""
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=2, sort_keys=True, default=str)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_open(path, "w") as f:
+        json.dump(obj, f, indent=2, sort_keys=True, default=str)
     return path
