@@ -63,16 +63,18 @@ def joint_rmse_deg(codec: SoftmaxCodec, predicted_motor: Tensor, target_deg: Ten
     return float((angles - target_deg).pow(2).mean().sqrt())
 
 
-def generation_scores(network: PVMDNN, codec: SoftmaxCodec, batch: dict[str, Tensor]) -> tuple[dict, Rollout]:
+def generation_scores(
+    network: PVMDNN, codec: SoftmaxCodec, batch: dict[str, Tensor], record: Sequence[str] = ()
+) -> tuple[dict, Rollout]:
     """Experiment 1: closed-loop generation from each primitive's learned u^0 and the home input.
 
-    Returns ``vision_mse``, ``joint_rmse_deg`` and, as the yardstick of issue 7, ``mean_frame_mse``
-    (a predictor that outputs each sequence's mean frame at every step), with the rollout.
+    Returns ``vision_mse``, ``joint_rmse_deg`` and, as a yardstick, ``mean_frame_mse`` (a predictor
+    that outputs each sequence's mean frame at every step), with the rollout (recording ``record``).
     """
     vision, motor = batch["vision"], batch["motor"]
     with torch.no_grad():
         u0 = network.learned_initial_internal(batch["idxd"])
-        r = network.imagine(u0, vision[:, 0], motor[:, 0], vision.shape[1] - 1)
+        r = network.imagine(u0, vision[:, 0], motor[:, 0], vision.shape[1] - 1, record=tuple(record))
     target = vision[:, 1:]
     mean_frame = target.mean(1, keepdim=True).expand_as(target)
     scores = {

@@ -25,7 +25,7 @@ from datamodules.sequence_datamodule import SequenceDataset  # noqa: E402
 from datamodules.sequences import load_sequences  # noqa: E402
 from pvmdnn.cli import PVMDNNCLI  # noqa: E402
 from pvmdnn.ers import ERSConfig  # noqa: E402
-from pvmdnn.evaluation import CONDITIONS, experiment2_scores, recognition_target  # noqa: E402
+from pvmdnn.evaluation import CONDITIONS, experiment2_scores, generation_scores, recognition_target  # noqa: E402
 from pvmdnn.plotting import ers_figure, representation_pca_figure, write_gif  # noqa: E402
 
 
@@ -93,14 +93,7 @@ def main(argv: list[str] | None = None) -> dict:
     ers_figure(batch, result, codec, err, f"{opts.condition} on sequence {opts.sequence}").savefig(
         out / f"fig3_{opts.condition}.png", dpi=110
     )
-    with torch.no_grad():
-        train_roll = net.imagine(
-            net.learned_initial_internal(train["idxd"]),
-            train["vision"][:, 0],
-            train["motor"][:, 0],
-            train["vision"].shape[1] - 1,
-            record=("VS", "PS", "PF"),
-        )
+    _, train_roll = generation_scores(net, codec, train, record=("VS", "PS", "PF"))
     representation_pca_figure(
         train_roll.activations,
         result.activations,

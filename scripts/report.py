@@ -141,7 +141,7 @@ def main(argv: list[str] | None = None) -> dict:
 
     # ---------------------------------------------------------------- Experiment 1
     train = dm.training_batch()
-    gen, rollout = generation_scores(net, codec, train)
+    gen, rollout = generation_scores(net, codec, train, record=("VS", "PS", "PF"))
     results["experiment1"] = gen
     sel = list(range(0, len(info["names"]), max(1, len(info["names"]) // 4)))[:4]
     joint_figure(train["joints"][sel, 1:], codec.decode(rollout.motor[sel]), [info["names"][i] for i in sel]).savefig(
@@ -198,16 +198,8 @@ def main(argv: list[str] | None = None) -> dict:
         ers_figure(one, r, codec, err, f"{condition} on test sequence 0").savefig(
             out / f"fig3_{condition}.png", dpi=100
         )
-    with torch.no_grad():
-        tr = net.imagine(
-            net.learned_initial_internal(train["idxd"]),
-            train["vision"][:, 0],
-            train["motor"][:, 0],
-            train["vision"].shape[1] - 1,
-            record=("VS", "PS", "PF"),
-        )
     representation_pca_figure(
-        tr.activations,
+        rollout.activations,
         res["ers_vision"].select(slice(0, 1)).activations,
         info["names"],
         one["labels"][0].numpy(),
