@@ -43,9 +43,9 @@ class PVMDNNModule(L.LightningModule):
     first inputs are the sequence's frame 0 and proprioception 0. The targets are the
     one-step-ahead frames v̄^{t+1}, ȳ^{t+1}. Per sequence
 
-        E = E_V + E_P,  E_V = Σ_t Σ_i (v̄_i^t - v_i^t)^2,  E_P = Σ_t Σ_i ȳ_i^t log(ȳ_i^t / y_i^t),
+        E = w_V E_V + w_P E_P,  E_V = Σ_t Σ_i (v̄_i^t - v_i^t)^2,  E_P = Σ_t Σ_i ȳ_i^t log(ȳ_i^t / y_i^t),
 
-    and the loss is the mean of E over the sequences of the batch; gradients flow through
+    (the paper: w_V = w_P = 1) and the loss is the mean of E over the sequences of the batch; gradients flow through
     the whole sequence (BPTT) into kernels, weights, biases and the sequence's learned
     initial states u^0.
 
@@ -66,6 +66,10 @@ class PVMDNNModule(L.LightningModule):
         test_conditions: Experiment 2 conditions that ``trainer.test`` scores (default all four:
             ``ers_vision``, ``ers_motor``, ``entrain_vision``, ``entrain_motor``).
         test_steps: ERS time steps per test sequence (default: the whole sequence).
+        vision_weight: w_V of the training loss (the paper: 1).
+        motor_weight: w_P of the training loss (the paper: 1). E_V sums 3072 pixels per step and E_P
+            20 softmax units, so with w_P = 1 the vision error dominates every shared weight,
+            including the P pathway's through the P_S → V_S lateral kernel.
     """
 
     def __init__(
@@ -77,12 +81,14 @@ class PVMDNNModule(L.LightningModule):
         codec: dict[str, Any] | None = None,
         visual: VisualPathwayConfig | None = None,
         proprio: ProprioceptivePathwayConfig | None = None,
-        impl: str = "reference",
+        impl: str = "fast",
         optimizer: OptimizerCallable = torch.optim.Adam,
         image_log_every_n_epochs: int = 50,
         ers: ERSConfig | None = None,
         test_conditions: list[str] | None = None,
         test_steps: int | None = None,
+        vision_weight: float = 1.0,
+        motor_weight: float = 1.0,
     ) -> None:
         super().__init__()
         if image_log_every_n_epochs < 1:
@@ -104,6 +110,10 @@ class PVMDNNModule(L.LightningModule):
         if test_steps is not None and test_steps < 1:
             raise ValueError(f"model.test_steps must be >= 1 or null, got {test_steps}")
         self.test_steps = test_steps
+        for key, w in (("vision_weight", vision_weight), ("motor_weight", motor_weight)):
+            if not (w >= 0 and w < float("inf")):
+                raise ValueError(f"model.{key} must be a finite number >= 0, got {w}")
+        self.vision_weight, self.motor_weight = float(vision_weight), float(motor_weight)
         self._recognition: RecognitionTarget | None = None
 
     # ------------------------------------------------------------------ closed-loop pass
@@ -149,7 +159,7 @@ class PVMDNNModule(L.LightningModule):
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
         rollout, e_v, e_p = self.losses(batch)
         self._check_finite("train", E_V=e_v, E_P=e_p)
-        loss = e_v + e_p
+        loss = self.vision_weight * e_v + self.motor_weight * e_p
         bs = batch["vision"].shape[0]
         self.log("train/loss", loss, prog_bar=True, batch_size=bs)
         self.log("train/E_V", e_v, batch_size=bs)
@@ -162,7 +172,7 @@ class PVMDNNModule(L.LightningModule):
         _, e_v, e_p = self.losses(batch)
         self._check_finite("val", E_V=e_v, E_P=e_p)
         bs = batch["vision"].shape[0]
-        self.log("val/loss", e_v + e_p, prog_bar=True, batch_size=bs, sync_dist=True)
+        self.log("val/loss", self.vision_weight * e_v + self.motor_weight * e_p, prog_bar=True, batch_size=bs, sync_dist=True)
         self.log("val/E_V", e_v, batch_size=bs, sync_dist=True)
         self.log("val/E_P", e_p, batch_size=bs, sync_dist=True)
 

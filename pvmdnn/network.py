@@ -282,7 +282,7 @@ class PVMDNN(nn.Module):
         num_sequences: int = 16,
         visual: VisualPathwayConfig | None = None,
         proprio: ProprioceptivePathwayConfig | None = None,
-        impl: str = "reference",
+        impl: str = "fast",
     ) -> None:
         super().__init__()
         if impl not in self.IMPLS:
