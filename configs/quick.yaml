@@ -48,6 +48,8 @@ model:
       init_args:
         lr: 0.003
     image_log_every_n_epochs: 50
+    ers: {window: 10, iterations: 10, lr: 0.1}   # cheaper than the paper's W=30 / 50 iterations
+    test_steps: null                             # every step of the 4 ERS test sequences
 data:
   class_path: datamodules.PrimitivesDataModule
   init_args:

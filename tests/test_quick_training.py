@@ -1,0 +1,32 @@
+"""Slow: configs/quick.yaml trained for a reduced number of epochs on the 16 simulated primitives."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from conftest import ROOT
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+
+@pytest.mark.slow
+def test_quick_config_losses_fall_and_ers_beats_entrainment(tmp_path):
+    from test_fit import load_fit_script
+
+    cli = load_fit_script().main([
+        "--config", str(ROOT / "configs" / "quick.yaml"), "--trainer.logger.init_args.save_dir", str(tmp_path / "runs"),
+        "--data.init_args.data_dir", str(tmp_path / "data"), "--trainer.max_epochs", "150",
+        "--model.init_args.ers.window", "10", "--model.init_args.ers.iterations", "5",
+        "--model.init_args.test_steps", "60", "--trainer.enable_progress_bar", "false",
+    ])
+    acc = EventAccumulator(str(Path(cli.trainer.logger.log_dir)))
+    acc.Reload()
+    loss = [e.value for e in acc.Scalars("train/loss")]
+    assert sum(loss[-5:]) / 5 < 0.3 * loss[0], loss[::10]
+    gen = [e.value for e in acc.Scalars("val/gen/vision_mse")]
+    assert gen[-1] < gen[0], gen
+    m = {k: float(v) for k, v in cli.trainer.callback_metrics.items()}
+    # Intention recognition needs error minimisation: ERS on vision recognises, entrainment does not.
+    assert m["test/ers_vision/recognition_acc"] > m["test/entrain_vision/recognition_acc"] + 0.1, m
+    assert m["test/ers_vision/recognition_acc"] > 2 / 16, m
+    assert m["test/ers_vision/vision_mse"] < m["test/entrain_vision/vision_mse"], m
