@@ -52,8 +52,9 @@ class ERSEvaluation(L.Callback):
         with torch.inference_mode(False):
             train = {k: v.clone().to(pl_module.device) for k, v in dm.training_batch().items()}
             target = recognition_target(pl_module.network, train, dm.sequence_info["gesture"])
-            scores, _ = experiment2_scores(pl_module.network, pl_module.codec, test, self.config, target,
-                                           self.conditions, self.steps)
+            scores, _ = experiment2_scores(
+                pl_module.network, pl_module.codec, test, self.config, target, self.conditions, self.steps
+            )
         for condition, metrics in scores.items():
             for name, value in metrics.items():
                 pl_module.log(f"val/ers/{condition}/{name}", value, batch_size=self.num_sequences, sync_dist=True)

@@ -37,7 +37,8 @@ class GenerationCheck(L.Callback):
             names = trainer.datamodule.sequence_info["names"] if hasattr(trainer.datamodule, "sequence_info") else None
             names = [names[i] for i in batch["idxd"][:n].tolist()] if names else None
             for writer in figure_writers(trainer):
-                writer.add_image("val/gen/frames", frame_grid(batch["vision"][:n, 1:], rollout.vision[:n]),
-                                 trainer.global_step)
+                writer.add_image(
+                    "val/gen/frames", frame_grid(batch["vision"][:n, 1:], rollout.vision[:n]), trainer.global_step
+                )
                 fig = joint_figure(batch["joints"][:n, 1:], pl_module.codec.decode(rollout.motor[:n]), names)
                 writer.add_figure("val/gen/joints", fig, trainer.global_step)

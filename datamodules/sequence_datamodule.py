@@ -119,8 +119,7 @@ class SequenceDataModule(L.LightningDataModule):
     @property
     def codec_kwargs(self) -> dict[str, Any]:
         _ = self.train_data
-        return {"low": self.codec.low, "high": self.codec.high, "units": self.codec.units,
-                "width": self.codec.width}
+        return {"low": self.codec.low, "high": self.codec.high, "units": self.codec.units, "width": self.codec.width}
 
     @property
     def sequence_info(self) -> dict[str, list[str]]:
@@ -137,8 +136,7 @@ class SequenceDataModule(L.LightningDataModule):
     # ----------------------------------------------------------------- loaders
     def _load_like_train(self, path: str | Path) -> SequenceData:
         t = self.train_data
-        return load_sequences(path, image_size=t.image_size, num_joints=t.num_joints,
-                              softmax_units=t.softmax_units)
+        return load_sequences(path, image_size=t.image_size, num_joints=t.num_joints, softmax_units=t.softmax_units)
 
     def setup(self, stage: str | None = None) -> None:
         _ = self.train_data

@@ -134,11 +134,16 @@ def load_sequences(
     sums = motor.sum(-1)
     worst = float(np.abs(sums - 1).max())
     if worst > softmax_tol:
-        raise _fail(path, "motor", f"softmax rows must sum to 1 along the last axis, worst row sums to "
-                    f"{sums.flat[np.abs(sums - 1).argmax()]:.4g}")
+        raise _fail(
+            path,
+            "motor",
+            f"softmax rows must sum to 1 along the last axis, worst row sums to "
+            f"{sums.flat[np.abs(sums - 1).argmax()]:.4g}",
+        )
     if image_size is not None and tuple(vision.shape[2:]) != tuple(image_size):
-        raise _fail(path, "vision", f"frames are {tuple(vision.shape[2:])} (H, W), the model expects "
-                    f"{tuple(image_size)}")
+        raise _fail(
+            path, "vision", f"frames are {tuple(vision.shape[2:])} (H, W), the model expects {tuple(image_size)}"
+        )
     if num_joints is not None and motor.shape[2] != num_joints:
         raise _fail(path, "motor", f"has {motor.shape[2]} joints, expected {num_joints}")
     if softmax_units is not None and motor.shape[3] != softmax_units:

@@ -3,15 +3,25 @@
 from pvmdnn.codec import SoftmaxCodec
 from pvmdnn.config import ProprioceptivePathwayConfig, VisualPathwayConfig
 from pvmdnn.network import (
-           MODES,
-           PVMDNN,
-           ProprioceptivePathway,
-           Rollout,
-           State,
-           VisualPathway,
-           prediction_errors,
+    MODES,
+    PVMDNN,
+    ProprioceptivePathway,
+    Rollout,
+    State,
+    VisualPathway,
+    prediction_errors,
 )
 
-__all__ = ["MODES", "PVMDNN", "ProprioceptivePathway", "ProprioceptivePathwayConfig", "Rollout",
-           "SoftmaxCodec", "State", "VisualPathway", "VisualPathwayConfig", "prediction_errors"]
+__all__ = [
+    "MODES",
+    "PVMDNN",
+    "ProprioceptivePathway",
+    "ProprioceptivePathwayConfig",
+    "Rollout",
+    "SoftmaxCodec",
+    "State",
+    "VisualPathway",
+    "VisualPathwayConfig",
+    "prediction_errors",
+]
 __version__ = "0.1.0"

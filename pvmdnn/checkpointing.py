@@ -19,8 +19,9 @@ class AtomicCheckpointIO(TorchCheckpointIO):
     Trainer plugin: ``trainer.plugins: [{class_path: pvmdnn.checkpointing.AtomicCheckpointIO}]``.
     """
 
-    def save_checkpoint(self, checkpoint: dict[str, Any], path: str | os.PathLike,
-                        storage_options: Any | None = None) -> None:
+    def save_checkpoint(
+        self, checkpoint: dict[str, Any], path: str | os.PathLike, storage_options: Any | None = None
+    ) -> None:
         if storage_options is not None:
             raise TypeError(f"{type(self).__name__} does not take storage_options, got {storage_options!r}")
         with atomic_open(path, "wb") as f:

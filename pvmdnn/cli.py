@@ -38,10 +38,15 @@ class PVMDNNCLI(LightningCLI):
     def add_arguments_to_parser(self, parser: LightningArgumentParser) -> None:
         for source, target in LINKED_SIZES.items():
             parser.link_arguments(f"data.{source}", f"model.init_args.{target}", apply_on="instantiate")
-        parser.add_argument("--ckpt_path", type=str | None, default=None,
-                            help="Checkpoint to resume from (a path, or 'last' / 'best').")
-        parser.add_argument("--test_after_fit", type=bool, default=True,
-                            help="Run trainer.test (ERS scores) on the best checkpoint after fitting.")
+        parser.add_argument(
+            "--ckpt_path", type=str | None, default=None, help="Checkpoint to resume from (a path, or 'last' / 'best')."
+        )
+        parser.add_argument(
+            "--test_after_fit",
+            type=bool,
+            default=True,
+            help="Run trainer.test (ERS scores) on the best checkpoint after fitting.",
+        )
 
     def before_instantiate_classes(self) -> None:
         if self.config.get("ckpt_path") != "last":

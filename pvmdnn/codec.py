@@ -29,9 +29,7 @@ class SoftmaxCodec:
         width: Gaussian width σ in degrees; defaults to the reference spacing.
     """
 
-    def __init__(
-        self, low: float = 0.0, high: float = 120.0, units: int = 10, width: float | None = None
-    ) -> None:
+    def __init__(self, low: float = 0.0, high: float = 120.0, units: int = 10, width: float | None = None) -> None:
         if units < 2:
             raise ValueError(f"codec 'units' must be >= 2, got {units}")
         if not high > low:

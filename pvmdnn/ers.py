@@ -138,18 +138,22 @@ class ERSConfig:
         if len(self.betas) != 2 or not all(0.0 <= b < 1.0 for b in self.betas):
             raise ValueError(f"ers.betas must be two numbers in [0, 1), got {self.betas!r}")
         if self.window_start_activation not in ("context", "tanh"):
-            raise ValueError("ers.window_start_activation must be 'context' or 'tanh', "
-                             f"got {self.window_start_activation!r}")
+            raise ValueError(
+                f"ers.window_start_activation must be 'context' or 'tanh', got {self.window_start_activation!r}"
+            )
         if self.unobserved_first_input not in ("prediction", "observation"):
-            raise ValueError("ers.unobserved_first_input must be 'prediction' or 'observation', "
-                             f"got {self.unobserved_first_input!r}")
+            raise ValueError(
+                f"ers.unobserved_first_input must be 'prediction' or 'observation', got {self.unobserved_first_input!r}"
+            )
 
     def modality_weights(self, modality: str) -> tuple[float, float]:
         """(w_V, w_P) of a named condition."""
         if modality not in MODALITIES:
             raise ValueError(f"modality must be one of {MODALITIES}, got {modality!r}")
-        return (self.vision_weight if modality in ("vision", "both") else 0.0,
-                self.motor_weight if modality in ("motor", "both") else 0.0)
+        return (
+            self.vision_weight if modality in ("vision", "both") else 0.0,
+            self.motor_weight if modality in ("motor", "both") else 0.0,
+        )
 
 
 @dataclass
@@ -213,19 +217,18 @@ ProgressFn = Callable[[int, int, Tensor], None]
 
 def _check_inputs(network: PVMDNN, vision: Tensor, motor: Tensor) -> tuple[int, int]:
     if vision.dim() != 4 or tuple(vision.shape[2:]) != network.image_size:
-        raise ValueError(f"vision must be (B, T, {network.image_size[0]}, {network.image_size[1]}), "
-                         f"got {tuple(vision.shape)}")
+        raise ValueError(
+            f"vision must be (B, T, {network.image_size[0]}, {network.image_size[1]}), got {tuple(vision.shape)}"
+        )
     want = (network.num_joints, network.softmax_units)
     if motor.dim() != 4 or tuple(motor.shape[2:]) != want:
         raise ValueError(f"motor must be (B, T, {want[0]}, {want[1]}), got {tuple(motor.shape)}")
     if vision.shape[:2] != motor.shape[:2]:
-        raise ValueError(f"vision and motor disagree on (B, T): {tuple(vision.shape[:2])} vs "
-                         f"{tuple(motor.shape[:2])}")
+        raise ValueError(f"vision and motor disagree on (B, T): {tuple(vision.shape[:2])} vs {tuple(motor.shape[:2])}")
     return vision.shape[0], vision.shape[1]
 
 
-def _one_step_errors(vision_pred: Tensor, motor_log: Tensor, vision: Tensor, motor: Tensor
-                     ) -> tuple[Tensor, Tensor]:
+def _one_step_errors(vision_pred: Tensor, motor_log: Tensor, vision: Tensor, motor: Tensor) -> tuple[Tensor, Tensor]:
     """E_V, E_P of predictions (B, T', ...) of frames 1..T' against the observations (B, T, ...).
 
     Returns two (B, T') tensors, NaN where frame t+1 is beyond the observation.
@@ -235,7 +238,7 @@ def _one_step_errors(vision_pred: Tensor, motor_log: Tensor, vision: Tensor, mot
     e_v = vision_pred.new_full((b, steps), math.nan)
     e_p = vision_pred.new_full((b, steps), math.nan)
     if have > 0:
-        tv, tm = vision[:, 1:have + 1], motor[:, 1:have + 1]
+        tv, tm = vision[:, 1 : have + 1], motor[:, 1 : have + 1]
         e_v[:, :have] = (tv - vision_pred[:, :have]).pow(2).flatten(2).sum(2)
         e_p[:, :have] = (torch.xlogy(tm, tm) - tm * motor_log[:, :have]).flatten(2).sum(2)
     return e_v, e_p
@@ -256,8 +259,7 @@ class ErrorRegression:
         self.config = config or ERSConfig()
 
     # ------------------------------------------------------------------ helpers
-    def modality_weights(self, modality: str | Sequence[str] | Tensor | None, batch_size: int,
-                         like: Tensor) -> Tensor:
+    def modality_weights(self, modality: str | Sequence[str] | Tensor | None, batch_size: int, like: Tensor) -> Tensor:
         """Per-element (w_V, w_P), (B, 2), from a name, one name per element, or a (B, 2) tensor."""
         cfg = self.config
         if modality is None:
@@ -269,8 +271,9 @@ class ErrorRegression:
             if w.shape == (2,):
                 w = w.expand(batch_size, 2)
             if w.shape != (batch_size, 2):
-                raise ValueError(f"modality weights must have shape ({batch_size}, 2) = (w_V, w_P) per "
-                                 f"element, got {tuple(w.shape)}")
+                raise ValueError(
+                    f"modality weights must have shape ({batch_size}, 2) = (w_V, w_P) per element, got {tuple(w.shape)}"
+                )
             if not (torch.isfinite(w).all() and (w >= 0).all()):
                 raise ValueError(f"modality weights must be finite and >= 0, got {w.tolist()}")
         else:
@@ -392,18 +395,20 @@ class ErrorRegression:
                 optimizer.step()
             except RuntimeError as exc:  # e.g. lr / (1 - β1^k) overflowing float32
                 raise ERSDivergenceError(
-                    step, f"ERS diverged at time step t={step} (window start s={start}), iteration {i}: "
-                          f"the Adam update failed ({exc}); lower ers.lr (now {cfg.lr})") from exc
+                    step,
+                    f"ERS diverged at time step t={step} (window start s={start}), iteration {i}: "
+                    f"the Adam update failed ({exc}); lower ers.lr (now {cfg.lr})",
+                ) from exc
         return before
 
-    def _run(self, vision: Tensor, motor: Tensor, steps: int, w: Tensor, record: tuple[str, ...],
-             progress: ProgressFn | None) -> ERSResult:
+    def _run(
+        self, vision: Tensor, motor: Tensor, steps: int, w: Tensor, record: tuple[str, ...], progress: ProgressFn | None
+    ) -> ERSResult:
         net, cfg = self.network, self.config
         batch = vision.shape[0]
         big_w = cfg.window
         # Leaf tensors U_s (layer -> (B, *shape)): the only thing the optimiser touches.
-        params = {k: x.detach().clone().requires_grad_(True)
-                  for k, x in net.neutral_initial_internal(batch).items()}
+        params = {k: x.detach().clone().requires_grad_(True) for k, x in net.neutral_initial_internal(batch).items()}
         observed = (w > 0).view(batch, 2, 1, 1)  # [:, 0] masks (B, H, W) frames, [:, 1] (B, D, S) codes
         feed_prediction = cfg.unobserved_first_input == "prediction"
         first_v, first_m = vision[:, 0], motor[:, 0]  # inputs of the window's first step
@@ -429,7 +434,7 @@ class ErrorRegression:
             if optimizer is None or not cfg.keep_moments:
                 optimizer = torch.optim.Adam(list(params.values()), lr=cfg.lr, betas=cfg.betas)
             v_in, m_in = first_v.unsqueeze(1), first_m.unsqueeze(1)  # (B, 1, H, W), (B, 1, D, S)
-            target_v, target_m = vision[:, s + 1:t + 1], motor[:, s + 1:t + 1]  # frames s+1..t
+            target_v, target_m = vision[:, s + 1 : t + 1], motor[:, s + 1 : t + 1]  # frames s+1..t
             clean_v = torch.where(observed[:, 0, None], target_v, 0.0)  # (B, n, H, W)
             clean_m = torch.where(observed[:, 1, None], target_m, 0.0)  # (B, n, D, S)
             if n > 0:
@@ -441,20 +446,30 @@ class ErrorRegression:
                     err[:, t] = self._window_error(r, n, clean_v, clean_m, w)
                     window = Rollout(r.vision[:, :n], r.motor[:, :n], r.motor_log[:, :n])
                     err_v[:, t], err_p[:, t] = prediction_errors(window, target_v, target_m)  # unweighted
-                finite = torch.stack([
-                    torch.isfinite(err[:, t]).all(), torch.isfinite(err0[:, t]).all(),
-                    torch.isfinite(r.vision[:, -1]).all(), torch.isfinite(r.motor_log[:, -1]).all(),
-                    *(torch.isfinite(p).all() for p in params.values()),
-                ])
+                finite = torch.stack(
+                    [
+                        torch.isfinite(err[:, t]).all(),
+                        torch.isfinite(err0[:, t]).all(),
+                        torch.isfinite(r.vision[:, -1]).all(),
+                        torch.isfinite(r.motor_log[:, -1]).all(),
+                        *(torch.isfinite(p).all() for p in params.values()),
+                    ]
+                )
                 if not bool(finite.all()):
-                    what = ["window error after optimisation", "window error before optimisation",
-                            "visual prediction", "proprioceptive prediction",
-                            *(f"U_{{t-W}}[{k}]" for k in params)]
+                    what = [
+                        "window error after optimisation",
+                        "window error before optimisation",
+                        "visual prediction",
+                        "proprioceptive prediction",
+                        *(f"U_{{t-W}}[{k}]" for k in params),
+                    ]
                     bad = [name for name, ok in zip(what, finite.tolist()) if not ok]
                     raise ERSDivergenceError(
-                        t, f"ERS diverged at time step t={t} (window start s={s}): non-finite "
-                           f"{', '.join(bad)}; lower ers.lr (now {cfg.lr}) or check the observations "
-                           "for NaN/inf")
+                        t,
+                        f"ERS diverged at time step t={t} (window start s={s}): non-finite "
+                        f"{', '.join(bad)}; lower ers.lr (now {cfg.lr}) or check the observations "
+                        "for NaN/inf",
+                    )
                 out_v.append(r.vision[:, -1])
                 out_m.append(r.motor[:, -1])
                 out_mlog.append(r.motor_log[:, -1])
@@ -476,8 +491,9 @@ class ErrorRegression:
             window_error_initial=err0,
             window_vision_error=err_v,
             window_motor_error=err_p,
-            window_start=torch.tensor([max(0, t - big_w) for t in range(steps)], dtype=torch.long,
-                                      device=vision.device),
+            window_start=torch.tensor(
+                [max(0, t - big_w) for t in range(steps)], dtype=torch.long, device=vision.device
+            ),
             final_window_initial={k: p.detach().clone() for k, p in params.items()},
         )
 
@@ -521,5 +537,11 @@ def entrain(
         r = network.rollout(u0, steps, mode, vision, motor, record=record)
     e_v, e_p = _one_step_errors(r.vision, r.motor_log, vision, motor)
     w = vision.new_tensor([[1.0, 0.0] if modality == "vision" else [0.0, 1.0]]).expand(batch, 2)
-    return ERSResult(vision=r.vision, motor=r.motor, vision_error=e_v, motor_error=e_p,
-                     activations=dict(r.activations), weights=w.contiguous())
+    return ERSResult(
+        vision=r.vision,
+        motor=r.motor,
+        vision_error=e_v,
+        motor_error=e_p,
+        activations=dict(r.activations),
+        weights=w.contiguous(),
+    )

@@ -47,8 +47,9 @@ def recognition_target(
     """
     names = sorted(set(gestures))
     gesture_of = [names.index(g) for g in gestures]
-    ref = build_reference(network, train_batch["vision"], train_batch["motor"], train_batch["idxd"],
-                          train_batch["idxd"], layers=layers)
+    ref = build_reference(
+        network, train_batch["vision"], train_batch["motor"], train_batch["idxd"], train_batch["idxd"], layers=layers
+    )
     return RecognitionTarget(ref, gesture_of, names)
 
 
@@ -147,8 +148,13 @@ def experiment2_scores(
         modality = [CONDITIONS[c][1] for c in ers_conditions for _ in range(b)]
         k = len(ers_conditions)
         res = ErrorRegression(network, config).run(
-            vision.repeat(k, 1, 1, 1), motor.repeat(k, 1, 1, 1), steps=steps, modality=modality,
-            record=record, progress=progress)
+            vision.repeat(k, 1, 1, 1),
+            motor.repeat(k, 1, 1, 1),
+            steps=steps,
+            modality=modality,
+            record=record,
+            progress=progress,
+        )
         for i, c in enumerate(ers_conditions):
             results[c] = res.select(slice(i * b, (i + 1) * b))
     for c in conditions:

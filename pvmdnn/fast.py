@@ -114,18 +114,19 @@ class _Group:
 
     @property
     def c_in(self) -> int:
-        return sum(s.c_in * s.f_in ** 2 for s in self.sources)
+        return sum(s.c_in * s.f_in**2 for s in self.sources)
 
 
-def _build_group(sources: list[_Source], c_out: int, f_out: int, out_size: tuple[int, int],
-                 shapes: dict[str, tuple[int, ...]]) -> _Group:
+def _build_group(
+    sources: list[_Source], c_out: int, f_out: int, out_size: tuple[int, int], shapes: dict[str, tuple[int, ...]]
+) -> _Group:
     for s in sources:
         s.omin = tuple(min(t[2] for t in s.taps[d]) for d in range(2))
         s.omax = tuple(max(t[2] for t in s.taps[d]) for d in range(2))
     taps = tuple(max(s.omax[d] - s.omin[d] + 1 for s in sources) for d in range(2))
     g = _Group(sources, c_out, f_out, out_size, taps)
     total = sum(math.prod(shapes[s.weight]) for s in sources)
-    index = torch.full((c_out * f_out ** 2, g.c_in, taps[0], taps[1]), total, dtype=torch.long)
+    index = torch.full((c_out * f_out**2, g.c_in, taps[0], taps[1]), total, dtype=torch.long)
     base, ch = 0, 0
     for s in sources:
         shp = shapes[s.weight]
@@ -144,7 +145,7 @@ def _build_group(sources: list[_Source], c_out: int, f_out: int, out_size: tuple
                         assert index[ob, ib, mh, mw] == total
                         index[ob, ib, mh, mw] = base + flat
         base += math.prod(shp)
-        ch += s.c_in * s.f_in ** 2
+        ch += s.c_in * s.f_in**2
     g.index = index
     return g
 
@@ -173,7 +174,7 @@ def _pad_conv(x: Tensor, w: Tensor, pads: tuple[int, int, int, int], bias: Tenso
     cols = x.shape[3] + left + right - kw + 1
     if r0 == 0 and c0 == 0 and rows == y.shape[2] and cols == y.shape[3]:
         return y
-    return y[:, :, r0:r0 + rows, c0:c0 + cols]
+    return y[:, :, r0 : r0 + rows, c0 : c0 + cols]
 
 
 def _is_full(pads: tuple[int, int, int, int], w: Tensor) -> bool:
@@ -233,20 +234,39 @@ class Plan:
         self.bx = (-(-self.image[0] // fx), -(-self.image[1] // fx))  # blocked image grid
         self.mask_f = (self.bf[0] * f, self.bf[1] * f) != tuple(self.sz_f)
         rlo = (r - 1) // 2
-        shapes = {n: tuple(p.shape) for n, p in (
-            ("k_in", vis.k_in), ("k_fm", vis.k_fm), ("k_mf", vis.k_mf), ("k_out", vis.k_out),
-            ("k_rec_f", vis.k_rec_f), ("k_rec_m", vis.k_rec_m), ("k_rec_s", vis.k_rec_s))}
+        shapes = {
+            n: tuple(p.shape)
+            for n, p in (
+                ("k_in", vis.k_in),
+                ("k_fm", vis.k_fm),
+                ("k_mf", vis.k_mf),
+                ("k_out", vis.k_out),
+                ("k_rec_f", vis.k_rec_f),
+                ("k_rec_m", vis.k_rec_m),
+                ("k_rec_s", vis.k_rec_s),
+            )
+        }
 
         def src(weight, kind, c_in, f_in, k, s, f_out, pad_lo):
             t = _taps_1d(kind, k, s, f_in, f_out, pad_lo)
             return _Source(weight, kind, c_in, f_in, (t, list(t)))
 
         # V_F drive: recurrent (same conv in V_F) + top-down (transposed conv from V_M)
-        self.g_f = _build_group([src("k_rec_f", "conv", c_f, f, r, 1, f, rlo),
-                                 src("k_mf", "convT", c_m, 1, k1, s1, f, 0)], c_f, f, self.bf, shapes)
+        self.g_f = _build_group(
+            [src("k_rec_f", "conv", c_f, f, r, 1, f, rlo), src("k_mf", "convT", c_m, 1, k1, s1, f, 0)],
+            c_f,
+            f,
+            self.bf,
+            shapes,
+        )
         # V_M drive: bottom-up (conv from V_F, stride s1) + recurrent
-        self.g_m = _build_group([src("k_fm", "conv", c_f, f, k1, s1, 1, 0),
-                                 src("k_rec_m", "conv", c_m, 1, r, 1, 1, rlo)], c_m, 1, self.sz_m, shapes)
+        self.g_m = _build_group(
+            [src("k_fm", "conv", c_f, f, k1, s1, 1, 0), src("k_rec_m", "conv", c_m, 1, r, 1, 1, rlo)],
+            c_m,
+            1,
+            self.sz_m,
+            shapes,
+        )
         # V_I -> V_F (conv, stride s0)
         self.g_in = _build_group([src("k_in", "conv", 1, fx, k0, s0, f, 0)], c_f, f, self.bf, shapes)
         # V_F -> V_O (transposed conv, stride s0)
@@ -254,10 +274,14 @@ class Plan:
         # V_S recurrent: native same conv
         self.g_s = _build_group([src("k_rec_s", "conv", c_s, 1, r, 1, 1, rlo)], c_s, 1, self.sz_s, shapes)
         # Placement of the sources in the fused buffers.
-        self.reg_f = [_region(self.bf, self.g_f.sources[0].omin, self.g_f.buf_size),
-                      _region(self.sz_m, self.g_f.sources[1].omin, self.g_f.buf_size)]
-        self.reg_m = [_region(self.bf, self.g_m.sources[0].omin, self.g_m.buf_size),
-                      _region(self.sz_m, self.g_m.sources[1].omin, self.g_m.buf_size)]
+        self.reg_f = [
+            _region(self.bf, self.g_f.sources[0].omin, self.g_f.buf_size),
+            _region(self.sz_m, self.g_f.sources[1].omin, self.g_f.buf_size),
+        ]
+        self.reg_m = [
+            _region(self.bf, self.g_m.sources[0].omin, self.g_m.buf_size),
+            _region(self.sz_m, self.g_m.sources[1].omin, self.g_m.buf_size),
+        ]
         # Paddings (left, right, top, bottom) of the single-source groups on their plain source.
         self.pad_in = self._pads(self.g_in, self.bx)
         self.pad_out = self._pads(self.g_out, self.bf)
@@ -312,8 +336,13 @@ class Plan:
 
 
 def _plan(net) -> Plan:
-    key = (net.visual.image_size, repr(net.visual.config), repr(net.proprio.config),
-           net.proprio.num_joints, net.proprio.softmax_units)
+    key = (
+        net.visual.image_size,
+        repr(net.visual.config),
+        repr(net.proprio.config),
+        net.proprio.num_joints,
+        net.proprio.softmax_units,
+    )
     cache = net.__dict__.setdefault("_fast_plan_cache", {})
     if key not in cache:
         cache[key] = Plan(net)
@@ -321,8 +350,25 @@ def _plan(net) -> Plan:
 
 
 # ---------------------------------------------------------------------------- derived weights
-WEIGHT_NAMES = ("W_f", "b_f", "W_m", "b_m", "W_in", "W_out", "b_out", "W_s", "b_s", "W_ms", "W_sm",
-                "K_p2v", "K_v2p", "W_p", "b_p", "W_mo", "b_mo")
+WEIGHT_NAMES = (
+    "W_f",
+    "b_f",
+    "W_m",
+    "b_m",
+    "W_in",
+    "W_out",
+    "b_out",
+    "W_s",
+    "b_s",
+    "W_ms",
+    "W_sm",
+    "K_p2v",
+    "K_v2p",
+    "W_p",
+    "b_p",
+    "W_mo",
+    "b_mo",
+)
 
 
 def _gather(index: Tensor, kernels: list[Tensor]) -> Tensor:
@@ -439,9 +485,9 @@ def _zero_outside(buf: Tensor, ch: slice, region: tuple[slice, slice]) -> None:
     rs, cs = region
     b = buf[..., ch, :, :]
     b[..., : rs.start, :] = 0
-    b[..., rs.stop:, :] = 0
+    b[..., rs.stop :, :] = 0
     b[..., rs, : cs.start] = 0
-    b[..., rs, cs.stop:] = 0
+    b[..., rs, cs.stop :] = 0
 
 
 def _fused_buffer(ref: Tensor, B: int, chans: list[int], buf: tuple[int, int], regions, cl: bool) -> Tensor:
@@ -475,7 +521,7 @@ def _full(src_sl: tuple[slice, slice], size: tuple[int, int]) -> bool:
 
 def _adjoint_weight(plan: Plan, adj: dict, W: dict[str, Tensor]) -> Tensor:
     """Kernel of a fused adjoint conv: flipped, transposed slices of the forward kernels."""
-    cfb = plan.c[0] * plan.f ** 2
+    cfb = plan.c[0] * plan.f**2
     parts = []
     for g, i in adj["contribs"]:
         w = W["W_f"] if g is plan.g_f else W["W_m"]
@@ -501,7 +547,7 @@ class _Rollout(torch.autograd.Function):
         mask = dev.get("mask")
         ref = uf0
         c_f, c_m, c_s = plan.c
-        cfb = c_f * plan.f ** 2
+        cfb = c_f * plan.f**2
         n_f, n_m, n_ps = plan.units
         n_p = n_f + n_m + n_ps
         al_f, al_m, al_s = (1.0 - 1.0 / t for t in plan.tau_v)
@@ -511,7 +557,7 @@ class _Rollout(torch.autograd.Function):
         WM = _cl(ref, T + 1, B, c_m, *plan.sz_m, cl=cl)
         WS = _cl(ref, T + 1, B, c_s, *plan.sz_s, cl=cl)
         WP = ref.new_empty(T + 1, B, n_p + plan.n_in)  # [w_P^{t-1}, P^t] at slot t
-        X = _cl(ref, T + 1, B, plan.fx ** 2, *plan.bx, cl=cl)  # X[t]: input of step t, X[t+1]: its prediction
+        X = _cl(ref, T + 1, B, plan.fx**2, *plan.bx, cl=cl)  # X[t]: input of step t, X[t+1]: its prediction
         ML = ref.new_empty(T, B, plan.joints, plan.softmax)  # motor log predictions
         UF = _cl(ref, T if rec[0] else 1, B, cfb, *plan.bf, cl=cl)
         UM = _cl(ref, T if rec[1] else 1, B, c_m, *plan.sz_m, cl=cl)
@@ -599,16 +645,16 @@ class _Rollout(torch.autograd.Function):
         saved = ctx.saved_tensors
         W = dict(zip(WEIGHT_NAMES, saved[:nw]))
         x_ext, p_ext, WF, WM, WS, WP, X, ML = saved[nw:]
-        need = dict(zip(WEIGHT_NAMES, ctx.needs_input_grad[1:1 + nw]))
-        n_state = ctx.needs_input_grad[1 + nw:1 + nw + 8]
-        need_x, need_p = ctx.needs_input_grad[1 + nw + 8:1 + nw + 10]
+        need = dict(zip(WEIGHT_NAMES, ctx.needs_input_grad[1 : 1 + nw]))
+        n_state = ctx.needs_input_grad[1 + nw : 1 + nw + 8]
+        need_x, need_p = ctx.needs_input_grad[1 + nw + 8 : 1 + nw + 10]
         wgrad = any(need.values())
         T = steps
         B = WF.shape[1]
         dev = plan.on(WF)
         mask = dev.get("mask")
         c_f, c_m, c_s = plan.c
-        cfb = c_f * plan.f ** 2
+        cfb = c_f * plan.f**2
         n_f, n_m, n_ps = plan.units
         n_p = n_f + n_m + n_ps
         al_f, al_m, al_s = (1.0 - 1.0 / t for t in plan.tau_v)
@@ -620,8 +666,11 @@ class _Rollout(torch.autograd.Function):
         A_m = _adjoint_weight(plan, plan.adj_m, W).mul_(0.5)
         W_in, W_out = W["W_in"], W["W_out"]
         adj_out = _conv_fn(_flipT(W_out).mul_(0.5), plan.apad_out)
-        adj_in = (_convT_fn(W_in * 0.5, 1, (0, 0), native=False) if plan.pad_in == (0, 0, 0, 0)
-                  else _conv_fn(_flipT(W_in).mul_(0.5), plan.apad_in))
+        adj_in = (
+            _convT_fn(W_in * 0.5, 1, (0, 0), native=False)
+            if plan.pad_in == (0, 0, 0, 0)
+            else _conv_fn(_flipT(W_in).mul_(0.5), plan.apad_in)
+        )
         adj_s = _conv_fn(_flipT(W["W_s"]).mul_(0.5), plan.apad_s)
         adj_ms = _convT_fn(W["W_ms"] * 0.5, s2, plan.op_ms, native=not cl and WF.device.type == "cpu")
         W_sm_h = W["W_sm"] * 0.5
@@ -647,7 +696,8 @@ class _Rollout(torch.autograd.Function):
         WFt, WMt, WSt, WPt, Xt, MLt = (x.unbind(0) for x in (WF, WM, WS, WP, X, ML))
         gUFt, gUMt, gUSt, gUPt = (
             (None if g is None else (g.unbind(0) if r else [None] * (T - 1) + [g[0]]))
-            for g, r in zip((gUF, gUM, gUS, gUP), rec))
+            for g, r in zip((gUF, gUM, gUS, gUP), rec)
+        )
         sl_s = slice(n_f + n_m, None)
         gwf = _cl(WF, B, cfb, *plan.bf, zero=True, cl=cl)
         gwm = _cl(WF, B, c_m, *plan.sz_m, zero=True, cl=cl)
@@ -731,8 +781,7 @@ class _Rollout(torch.autograd.Function):
                 else:
                     g_p0 = g_p_t
         # initial states: ũ^{-1} enters step 0 with weight α
-        grads_state = [qf * (0.5 * al_f), qm * (0.5 * al_m), qs * (0.5 * al_s), qp * (0.5 * al_p),
-                       gwf, gwm, gws, gwp]
+        grads_state = [qf * (0.5 * al_f), qm * (0.5 * al_m), qs * (0.5 * al_s), qp * (0.5 * al_p), gwf, gwm, gws, gwp]
         grads_state = [g if n else None for g, n in zip(grads_state, n_state)]
         # inputs
         gx_ext = gp_ext = None
@@ -754,12 +803,24 @@ class _Rollout(torch.autograd.Function):
         return (None, *[gw[n] for n in WEIGHT_NAMES], *grads_state, gx_ext, gp_ext)
 
 
-def _wconv(gout: Tensor, inp: Tensor, wshape, stride: int = 1, padding=(0, 0), transposed: bool = False,
-           output_padding=(0, 0)) -> Tensor:
+def _wconv(
+    gout: Tensor, inp: Tensor, wshape, stride: int = 1, padding=(0, 0), transposed: bool = False, output_padding=(0, 0)
+) -> Tensor:
     """Gradient of a (transposed) convolution's weight, one op over the whole batch."""
     w = inp.new_empty(wshape)
-    return _conv_bwd(gout, inp, w, None, [stride, stride], list(padding), [1, 1], transposed,
-                     list(output_padding), 1, [False, True, False])[1]
+    return _conv_bwd(
+        gout,
+        inp,
+        w,
+        None,
+        [stride, stride],
+        list(padding),
+        [1, 1],
+        transposed,
+        list(output_padding),
+        1,
+        [False, True, False],
+    )[1]
 
 
 def _src_wgrad(gout: Tensor, src: Tensor, omin: tuple[int, int], taps: tuple[int, int]) -> Tensor:
@@ -779,12 +840,13 @@ def _src_wgrad(gout: Tensor, src: Tensor, omin: tuple[int, int], taps: tuple[int
         offs.append(omin[d] + p)
     g = _wconv(gout, src, (gout.shape[1], src.shape[1], ks[0], ks[1]), padding=pads)
     if (ks[0], ks[1]) != taps:
-        g = g[:, :, offs[0]:offs[0] + taps[0], offs[1]:offs[1] + taps[1]]
+        g = g[:, :, offs[0] : offs[0] + taps[0], offs[1] : offs[1] + taps[1]]
     return g
 
 
-def _weight_grads(plan, W, need, T, vision_ext, x_ext, WF, WM, WS, WP, X,
-                  GF, GM, GS, GP, GX, GL) -> dict[str, Tensor | None]:
+def _weight_grads(
+    plan, W, need, T, vision_ext, x_ext, WF, WM, WS, WP, X, GF, GM, GS, GP, GX, GL
+) -> dict[str, Tensor | None]:
     """Gradients of the derived weights: each one batched op over all T·B steps."""
     gw = dict.fromkeys(WEIGHT_NAMES)
     n_f, n_m, n_ps = plan.units
@@ -793,13 +855,15 @@ def _weight_grads(plan, W, need, T, vision_ext, x_ext, WF, WM, WS, WP, X,
     gf2, gm2, gs2 = GF.flatten(0, 1), GM.flatten(0, 1), GS.flatten(0, 1)
     wf_in, wm_in = WF[:T].flatten(0, 1), WM[:T].flatten(0, 1)
     if need["W_f"]:
-        gw["W_f"] = torch.cat([_src_wgrad(gf2, src, s.omin, plan.g_f.taps)
-                               for src, s in zip((wf_in, wm_in), plan.g_f.sources)], 1)
+        gw["W_f"] = torch.cat(
+            [_src_wgrad(gf2, src, s.omin, plan.g_f.taps) for src, s in zip((wf_in, wm_in), plan.g_f.sources)], 1
+        )
     if need["b_f"]:
         gw["b_f"] = gf2.sum((0, 2, 3))
     if need["W_m"]:
-        gw["W_m"] = torch.cat([_src_wgrad(gm2, src, s.omin, plan.g_m.taps)
-                               for src, s in zip((wf_in, wm_in), plan.g_m.sources)], 1)
+        gw["W_m"] = torch.cat(
+            [_src_wgrad(gm2, src, s.omin, plan.g_m.taps) for src, s in zip((wf_in, wm_in), plan.g_m.sources)], 1
+        )
     if need["b_m"]:
         gw["b_m"] = gm2.sum((0, 2, 3))
     if need["W_in"]:
@@ -817,13 +881,14 @@ def _weight_grads(plan, W, need, T, vision_ext, x_ext, WF, WM, WS, WP, X,
     if need["W_ms"]:
         gw["W_ms"] = _wconv(gs2, wm_in, W["W_ms"].shape, stride=s2)
     if need["W_sm"]:
-        gw["W_sm"] = _wconv(gm2, WS[:T].flatten(0, 1), W["W_sm"].shape, stride=s2, transposed=True,
-                            output_padding=plan.op_sm)
+        gw["W_sm"] = _wconv(
+            gm2, WS[:T].flatten(0, 1), W["W_sm"].shape, stride=s2, transposed=True, output_padding=plan.op_sm
+        )
     if need["K_p2v"]:
-        gw["K_p2v"] = WP[:T, :, n_f + n_m:n_p].flatten(0, 1).t() @ gs2.flatten(1)
+        gw["K_p2v"] = WP[:T, :, n_f + n_m : n_p].flatten(0, 1).t() @ gs2.flatten(1)
     gp2 = GP.flatten(0, 1)
     if need["K_v2p"]:
-        gw["K_v2p"] = WS[1:].flatten(0, 1).flatten(1).t() @ gp2[:, n_f + n_m:]
+        gw["K_v2p"] = WS[1:].flatten(0, 1).flatten(1).t() @ gp2[:, n_f + n_m :]
     if need["W_p"]:
         gw["W_p"] = gp2.t() @ WP[:T].flatten(0, 1)
     if need["b_p"]:
@@ -840,8 +905,16 @@ def _weight_grads(plan, W, need, T, vision_ext, x_ext, WF, WM, WS, WP, X,
 
 
 # ---------------------------------------------------------------------------- entry point
-def fast_rollout(net, state: State, steps: int, vision_ext: bool, motor_ext: bool, vision: Tensor,
-                 motor: Tensor, record: tuple[str, ...]) -> Rollout:
+def fast_rollout(
+    net,
+    state: State,
+    steps: int,
+    vision_ext: bool,
+    motor_ext: bool,
+    vision: Tensor,
+    motor: Tensor,
+    record: tuple[str, ...],
+) -> Rollout:
     """Drop-in for the reference loop of :meth:`PVMDNN.rollout` (same arguments, same result)."""
     plan = _plan(net)
     T = int(steps)
@@ -865,7 +938,8 @@ def fast_rollout(net, state: State, steps: int, vision_ext: bool, motor_ext: boo
     rec = tuple(any(k in record for k in group) for group in (("VF",), ("VM",), ("VS",), PROPRIO_LAYERS))
     meta = (plan, T, bool(vision_ext), bool(motor_ext), rec, cl)
     vis_out, ML, WF, WM, WS, WP, UF, UM, US, UP = _Rollout.apply(
-        meta, *[Wd[n] for n in WEIGHT_NAMES], uf0, um0, us0, up0, wf0, wm0, ws0, wp0, x_ext, p_ext)
+        meta, *[Wd[n] for n in WEIGHT_NAMES], uf0, um0, us0, up0, wf0, wm0, ws0, wp0, x_ext, p_ext
+    )
     # back to the reference layout, (B, T, ...)
     motor_log = ML.transpose(0, 1)
 
@@ -896,7 +970,12 @@ def fast_rollout(net, state: State, steps: int, vision_ext: bool, motor_ext: boo
 
     activations = {k: acts(k, slice(1, T + 1)).transpose(0, 1) for k in record}
     internal = {k: ints(k, slice(0, T)).transpose(0, 1) for k in record}
-    final = State({k: ints(k, slice(-1, None))[0] for k in LAYERS},
-                  {k: acts(k, slice(T, T + 1))[0] for k in LAYERS})
-    return Rollout(vision=vis_out, motor=motor_log.exp(), motor_log=motor_log, activations=activations,
-                   internal=internal, final=final)
+    final = State({k: ints(k, slice(-1, None))[0] for k in LAYERS}, {k: acts(k, slice(T, T + 1))[0] for k in LAYERS})
+    return Rollout(
+        vision=vis_out,
+        motor=motor_log.exp(),
+        motor_log=motor_log,
+        activations=activations,
+        internal=internal,
+        final=final,
+    )

@@ -131,14 +131,18 @@ class PVMDNNModule(L.LightningModule):
     def _check_batch(self, batch: dict[str, Tensor]) -> None:
         v, m, idx = batch["vision"], batch["motor"], batch["idxd"]
         if v.dim() != 4 or tuple(v.shape[2:]) != self.network.image_size:
-            raise ValueError(f"batch 'vision' must be (B, L, {self.network.image_size[0]}, "
-                             f"{self.network.image_size[1]}), got {tuple(v.shape)}")
+            raise ValueError(
+                f"batch 'vision' must be (B, L, {self.network.image_size[0]}, "
+                f"{self.network.image_size[1]}), got {tuple(v.shape)}"
+            )
         want = (self.network.num_joints, self.network.softmax_units)
         if m.dim() != 4 or tuple(m.shape[2:]) != want:
             raise ValueError(f"batch 'motor' must be (B, L, {want[0]}, {want[1]}), got {tuple(m.shape)}")
         if int(idx.max()) >= self.network.num_sequences:
-            raise ValueError(f"batch 'idxd' holds sequence index {int(idx.max())} but the model has "
-                             f"{self.network.num_sequences} learned initial states")
+            raise ValueError(
+                f"batch 'idxd' holds sequence index {int(idx.max())} but the model has "
+                f"{self.network.num_sequences} learned initial states"
+            )
 
     def losses(self, batch: dict[str, Tensor]) -> tuple[Rollout, Tensor, Tensor]:
         """(rollout, mean E_V, mean E_P) of a batch in closed loop."""
@@ -172,7 +176,9 @@ class PVMDNNModule(L.LightningModule):
         _, e_v, e_p = self.losses(batch)
         self._check_finite("val", E_V=e_v, E_P=e_p)
         bs = batch["vision"].shape[0]
-        self.log("val/loss", self.vision_weight * e_v + self.motor_weight * e_p, prog_bar=True, batch_size=bs, sync_dist=True)
+        self.log(
+            "val/loss", self.vision_weight * e_v + self.motor_weight * e_p, prog_bar=True, batch_size=bs, sync_dist=True
+        )
         self.log("val/E_V", e_v, batch_size=bs, sync_dist=True)
         self.log("val/E_P", e_p, batch_size=bs, sync_dist=True)
 
@@ -193,8 +199,15 @@ class PVMDNNModule(L.LightningModule):
         """
         with torch.inference_mode(False):
             batch = {k: v.clone() for k, v in batch.items()}
-            scores, _ = experiment2_scores(self.network, self.codec, batch, self.ers_config, self._recognition,
-                                           self.test_conditions, self.test_steps)
+            scores, _ = experiment2_scores(
+                self.network,
+                self.codec,
+                batch,
+                self.ers_config,
+                self._recognition,
+                self.test_conditions,
+                self.test_steps,
+            )
         bs = batch["vision"].shape[0]
         for condition, metrics in scores.items():
             for name, value in metrics.items():
@@ -212,17 +225,25 @@ class PVMDNNModule(L.LightningModule):
         """Never write a checkpoint of a broken model (the previous ones stay as they are)."""
         bad = [k for k, v in checkpoint["state_dict"].items() if v.is_floating_point() and not torch.isfinite(v).all()]
         if bad:
-            raise NonFiniteLossError(f"refusing to save a checkpoint at epoch {self.current_epoch}: non-finite values "
-                                     f"in {bad[:5]}; the last good checkpoints are kept")
+            raise NonFiniteLossError(
+                f"refusing to save a checkpoint at epoch {self.current_epoch}: non-finite values "
+                f"in {bad[:5]}; the last good checkpoints are kept"
+            )
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         """Refuse a checkpoint of a model with other sizes, naming what differs."""
         saved = checkpoint.get("hyper_parameters", {})
-        diffs = [f"{k}: checkpoint {saved[k]!r}, this model {self.hparams[k]!r}"
-                 for k in SIZE_KEYS if k in saved and k in self.hparams and _norm(saved[k]) != _norm(self.hparams[k])]
+        diffs = [
+            f"{k}: checkpoint {saved[k]!r}, this model {self.hparams[k]!r}"
+            for k in SIZE_KEYS
+            if k in saved and k in self.hparams and _norm(saved[k]) != _norm(self.hparams[k])
+        ]
         own = self.state_dict()
-        diffs += [f"{k}: checkpoint shape {tuple(v.shape)}, this model {tuple(own[k].shape)}"
-                  for k, v in checkpoint.get("state_dict", {}).items() if k in own and own[k].shape != v.shape]
+        diffs += [
+            f"{k}: checkpoint shape {tuple(v.shape)}, this model {tuple(own[k].shape)}"
+            for k, v in checkpoint.get("state_dict", {}).items()
+            if k in own and own[k].shape != v.shape
+        ]
         if diffs:
             raise ValueError("the checkpoint was made by a model of other sizes:\n  " + "\n  ".join(diffs))
 
@@ -237,7 +258,8 @@ class PVMDNNModule(L.LightningModule):
         from pvmdnn.plotting import frame_grid, joint_figure
 
         target = batch["vision"][:n, 1:]
-        writer.add_image(f"{stage}/frames_target_vs_predicted", frame_grid(target, rollout.vision[:n]),
-                         self.global_step)
+        writer.add_image(
+            f"{stage}/frames_target_vs_predicted", frame_grid(target, rollout.vision[:n]), self.global_step
+        )
         fig = joint_figure(batch["joints"][:n, 1:], self.codec.decode(rollout.motor[:n]))
         writer.add_figure(f"{stage}/joints_target_vs_predicted", fig, self.global_step)

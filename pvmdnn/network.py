@@ -129,8 +129,10 @@ class VisualPathway(nn.Module):
         for k, s in zip(config.kernels, config.strides, strict=True):
             h, w = sizes[-1]
             if h < k or w < k:
-                raise ValueError(f"visual pathway: a {k}x{k} kernel does not fit maps of {h}x{w} "
-                                 f"(image_size={self.image_size}, kernels={config.kernels})")
+                raise ValueError(
+                    f"visual pathway: a {k}x{k} kernel does not fit maps of {h}x{w} "
+                    f"(image_size={self.image_size}, kernels={config.kernels})"
+                )
             sizes.append(((h - k) // s + 1, (w - k) // s + 1))
             pads.append(((h - k) % s, (w - k) % s))  # output_padding of the transposed twin
         self.map_sizes = {"VI": sizes[0], "VF": sizes[1], "VM": sizes[2], "VS": sizes[3]}
@@ -422,13 +424,20 @@ class PVMDNN(nn.Module):
             final=state,
         )
 
-    def imagine(self, initial: State | dict[str, Tensor], vision0: Tensor, motor0: Tensor, steps: int,
-                record: tuple[str, ...] | str = ()) -> Rollout:
+    def imagine(
+        self,
+        initial: State | dict[str, Tensor],
+        vision0: Tensor,
+        motor0: Tensor,
+        steps: int,
+        record: tuple[str, ...] | str = (),
+    ) -> Rollout:
         """Closed-loop generation (mental simulation) from the first inputs (B, H, W), (B, D, S)."""
         return self.rollout(initial, steps, "closed", vision0.unsqueeze(1), motor0.unsqueeze(1), record)
 
-    def observe(self, initial: State | dict[str, Tensor], vision: Tensor, motor: Tensor,
-                record: tuple[str, ...] | str = ()) -> Rollout:
+    def observe(
+        self, initial: State | dict[str, Tensor], vision: Tensor, motor: Tensor, record: tuple[str, ...] | str = ()
+    ) -> Rollout:
         """Open-loop generation (sensory entrainment) over all external steps."""
         return self.rollout(initial, vision.shape[1], "open", vision, motor, record)
 

@@ -75,8 +75,7 @@ class Reference:
         if labels.dim() == 1:
             labels = labels.view(-1, 1).expand(-1, t)
         if tuple(labels.shape) != (n, t):
-            raise ValueError(f"labels must be (N,) = ({n},) or (N, T) = ({n}, {t}), "
-                             f"got {tuple(labels.shape)}")
+            raise ValueError(f"labels must be (N,) = ({n},) or (N, T) = ({n}, {t}), got {tuple(labels.shape)}")
         rows = raw.reshape(n * t, -1)  # (M, F)
         mean = rows.mean(0)
         std = rows.std(0, unbiased=False) if rows.shape[0] > 1 else torch.ones_like(mean)
@@ -84,8 +83,14 @@ class Reference:
         sizes = tuple(math.prod(activations[k].shape[2:]) for k in layers)
         if balance_layers:
             scale = scale * torch.cat([scale.new_full((m,), math.sqrt(m)) for m in sizes])
-        return cls(features=(rows - mean) / scale, labels=labels.reshape(-1), layers=layers,
-                   layer_sizes=sizes, mean=mean, scale=scale)
+        return cls(
+            features=(rows - mean) / scale,
+            labels=labels.reshape(-1),
+            layers=layers,
+            layer_sizes=sizes,
+            mean=mean,
+            scale=scale,
+        )
 
     def transform(self, activations: dict[str, Tensor]) -> Tensor:
         """Standardise query activations layer -> (B, T, *shape) into (B, T, F)."""
@@ -156,8 +161,9 @@ def nearest_labels(reference: Reference, activations: dict[str, Tensor], chunk: 
     query = reference.transform(activations)  # (B, T, F)
     b, t = query.shape[:2]
     rows = query.reshape(b * t, -1)
-    nearest = torch.cat([torch.cdist(rows[i:i + chunk], reference.features).argmin(1)
-                         for i in range(0, rows.shape[0], chunk)])
+    nearest = torch.cat(
+        [torch.cdist(rows[i : i + chunk], reference.features).argmin(1) for i in range(0, rows.shape[0], chunk)]
+    )
     return reference.labels[nearest].view(b, t)
 
 

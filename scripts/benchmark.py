@@ -49,8 +49,11 @@ from pvmdnn.config import ProprioceptivePathwayConfig, VisualPathwayConfig  # no
 from pvmdnn.network import LAYERS, PVMDNN, prediction_errors  # noqa: E402
 
 IMPLS = ("reference", "fast")
-TINY = dict(image_size=(12, 16), visual=VisualPathwayConfig(channels=(2, 3, 4), kernels=(3, 4, 3)),
-            proprio=ProprioceptivePathwayConfig(units=(5, 4, 3)))
+TINY = dict(
+    image_size=(12, 16),
+    visual=VisualPathwayConfig(channels=(2, 3, 4), kernels=(3, 4, 3)),
+    proprio=ProprioceptivePathwayConfig(units=(5, 4, 3)),
+)
 
 
 def build_network(tiny: bool, device: torch.device, impl: str = "reference", seed: int = 0) -> PVMDNN:
@@ -89,7 +92,7 @@ class TrainEpoch:
         net, T = self.net, self.steps
         self.opt.zero_grad(set_to_none=True)
         r = net.rollout(net.learned_initial_internal(self.index), T, "closed", self.vision, self.motor)
-        e_v, e_p = prediction_errors(r, self.vision[:, 1:T + 1], self.motor[:, 1:T + 1])
+        e_v, e_p = prediction_errors(r, self.vision[:, 1 : T + 1], self.motor[:, 1 : T + 1])
         (e_v + e_p).mean().backward()
         self.opt.step()
 
@@ -101,9 +104,13 @@ class ERSStep:
         self.net, self.window, self.iterations = net, window, iterations
         batch = vision.shape[0]
         self.v_in, self.m_in = vision[:, :1], motor[:, :1]
-        self.target_v, self.target_m = vision[:, 1:window + 1], motor[:, 1:window + 1]
-        self.params = {k: (0.1 * torch.randn(batch, *net.layer_shape(k), generator=torch.Generator().manual_seed(2)))
-                       .to(vision.device).requires_grad_(True) for k in LAYERS}
+        self.target_v, self.target_m = vision[:, 1 : window + 1], motor[:, 1 : window + 1]
+        self.params = {
+            k: (0.1 * torch.randn(batch, *net.layer_shape(k), generator=torch.Generator().manual_seed(2)))
+            .to(vision.device)
+            .requires_grad_(True)
+            for k in LAYERS
+        }
         self.uses_ers = False
         try:
             from pvmdnn.ers import ErrorRegression, ERSConfig
@@ -123,11 +130,18 @@ class ERSStep:
             opt = torch.optim.Adam(list(self.params.values()), lr=0.1)
             if self.uses_ers:  # the ERS time step as ErrorRegression runs it (window start s=1)
                 step = self.window + 1
-                self.ers.optimise_window(self.params, opt, 1, self.v_in, self.m_in, self.target_v,
-                                         self.target_m, self.w, step)
+                self.ers.optimise_window(
+                    self.params, opt, 1, self.v_in, self.m_in, self.target_v, self.target_m, self.w, step
+                )
                 with torch.no_grad():
-                    net.rollout(self.ers._window_state(self.params, 1), self.window + 1, "closed",
-                                self.v_in, self.m_in, record="all")
+                    net.rollout(
+                        self.ers._window_state(self.params, 1),
+                        self.window + 1,
+                        "closed",
+                        self.v_in,
+                        self.m_in,
+                        record="all",
+                    )
             else:
                 for _ in range(self.iterations):
                     opt.zero_grad(set_to_none=True)
@@ -149,8 +163,9 @@ class Generate:
 
     def __call__(self) -> None:
         with torch.no_grad():
-            self.net.rollout(self.net.learned_initial_internal(self.index), self.steps, "closed",
-                             self.vision, self.motor)
+            self.net.rollout(
+                self.net.learned_initial_internal(self.index), self.steps, "closed", self.vision, self.motor
+            )
 
 
 def time_pair(make, repeats: int, warmup: int, device: torch.device) -> dict:
@@ -167,8 +182,13 @@ def time_pair(make, repeats: int, warmup: int, device: torch.device) -> dict:
             if i >= warmup:
                 times[impl].append(time.perf_counter() - t0)
     ref, fast = (statistics.median(times[impl]) for impl in IMPLS)
-    return {"reference_s": ref, "fast_s": fast, "ratio": ref / fast,
-            "reference_runs_s": times["reference"], "fast_runs_s": times["fast"]}
+    return {
+        "reference_s": ref,
+        "fast_s": fast,
+        "ratio": ref / fast,
+        "reference_runs_s": times["reference"],
+        "fast_runs_s": times["fast"],
+    }
 
 
 # ---------------------------------------------------------------------------- peak RSS
@@ -249,48 +269,73 @@ def main(argv: list[str] | None = None) -> dict:
     max_diff = check_same(nets["reference"], nets["fast"], vision, motor, steps)
 
     results: dict[str, dict] = {}
-    print(f"threads={args.threads} device={device} repeats={repeats} (ERS {ers_repeats}) "
-          f"{'tiny' if tiny else 'Table 1'} network; closed-loop max |ref - fast| = {max_diff:.2e}", flush=True)
-    results["train_epoch"] = time_pair(lambda impl: TrainEpoch(nets[impl], vision, motor, steps), repeats,
-                                       args.warmup, device)
+    print(
+        f"threads={args.threads} device={device} repeats={repeats} (ERS {ers_repeats}) "
+        f"{'tiny' if tiny else 'Table 1'} network; closed-loop max |ref - fast| = {max_diff:.2e}",
+        flush=True,
+    )
+    results["train_epoch"] = time_pair(
+        lambda impl: TrainEpoch(nets[impl], vision, motor, steps), repeats, args.warmup, device
+    )
     print(f"  train_epoch done: {results['train_epoch']['ratio']:.2f}x", flush=True)
     for b in (1, 8):
         results[f"ers_step_b{b}"] = time_pair(
-            lambda impl, b=b: ERSStep(nets[impl], vision[:b], motor[:b], window, iterations), ers_repeats,
-            args.warmup, device)
+            lambda impl, b=b: ERSStep(nets[impl], vision[:b], motor[:b], window, iterations),
+            ers_repeats,
+            args.warmup,
+            device,
+        )
         print(f"  ers_step_b{b} done: {results[f'ers_step_b{b}']['ratio']:.2f}x", flush=True)
-    results["generate"] = time_pair(lambda impl: Generate(nets[impl], vision, motor, steps), repeats,
-                                    args.warmup, device)
+    results["generate"] = time_pair(
+        lambda impl: Generate(nets[impl], vision, motor, steps), repeats, args.warmup, device
+    )
     scaling = {impl: results["ers_step_b8"][f"{impl}_s"] / results["ers_step_b1"][f"{impl}_s"] for impl in IMPLS}
 
-    rss = {impl: (None if args.no_rss or device.type != "cpu" else peak_rss(impl, tiny, args.threads))
-           for impl in IMPLS}
+    rss = {
+        impl: (None if args.no_rss or device.type != "cpu" else peak_rss(impl, tiny, args.threads)) for impl in IMPLS
+    }
     uses_ers = ERSStep(nets["fast"], vision[:1], motor[:1], window, iterations).uses_ers
     report = {
-        "config": {"network": "tiny" if tiny else "table1", "batch": batch, "steps": steps,
-                   "ers_window": window, "ers_iterations": iterations, "ers_uses_error_regression": uses_ers,
-                   "threads": args.threads, "device": str(device), "repeats": repeats,
-                   "ers_repeats": ers_repeats, "warmup": args.warmup, "quick": args.quick,
-                   "torch": torch.__version__, "python": platform.python_version(),
-                   "machine": platform.machine(), "cpu_count": os.cpu_count(),
-                   "torch_compile": "not used (no compile time)"},
+        "config": {
+            "network": "tiny" if tiny else "table1",
+            "batch": batch,
+            "steps": steps,
+            "ers_window": window,
+            "ers_iterations": iterations,
+            "ers_uses_error_regression": uses_ers,
+            "threads": args.threads,
+            "device": str(device),
+            "repeats": repeats,
+            "ers_repeats": ers_repeats,
+            "warmup": args.warmup,
+            "quick": args.quick,
+            "torch": torch.__version__,
+            "python": platform.python_version(),
+            "machine": platform.machine(),
+            "cpu_count": os.cpu_count(),
+            "torch_compile": "not used (no compile time)",
+        },
         "closed_loop_max_abs_diff": max_diff,
         "results": results,
         "ers_b8_over_b1": scaling,
         "peak_rss_mib": rss,
     }
-    rows = [("train_epoch", f"training epoch {batch}x{steps} (fwd+bwd+Adam)"),
-            ("ers_step_b1", f"ERS time step, batch 1 (W={window}, {iterations} it)"),
-            ("ers_step_b8", f"ERS time step, batch 8 (W={window}, {iterations} it)"),
-            ("generate", f"closed-loop generation {batch}x{steps}, no grad")]
+    rows = [
+        ("train_epoch", f"training epoch {batch}x{steps} (fwd+bwd+Adam)"),
+        ("ers_step_b1", f"ERS time step, batch 1 (W={window}, {iterations} it)"),
+        ("ers_step_b8", f"ERS time step, batch 8 (W={window}, {iterations} it)"),
+        ("generate", f"closed-loop generation {batch}x{steps}, no grad"),
+    ]
     print(f"\n{'workload':44s} {'reference':>12s} {'fast':>12s} {'ratio':>8s}")
     for key, label in rows:
         r = results[key]
         print(f"{label:44s} {r['reference_s'] * 1e3:10.1f}ms {r['fast_s'] * 1e3:10.1f}ms {r['ratio']:7.2f}x")
     print(f"{'ERS batch 8 / batch 1':44s} {scaling['reference']:11.2f}x {scaling['fast']:11.2f}x")
     if any(v is not None for v in rss.values()):
-        print(f"{'peak RSS of a training epoch (MiB)':44s} " + " ".join(
-            f"{v:11.0f} " if v is not None else f"{'n/a':>11s} " for v in (rss['reference'], rss['fast'])))
+        print(
+            f"{'peak RSS of a training epoch (MiB)':44s} "
+            + " ".join(f"{v:11.0f} " if v is not None else f"{'n/a':>11s} " for v in (rss["reference"], rss["fast"]))
+        )
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(report, indent=2))

@@ -55,8 +55,7 @@ def data_args_from_yaml(path: str | Path) -> dict[str, Any]:
     unknown = sorted(set(data) - set(_init_params()))
     if unknown:
         raise ValueError(
-            f"{path}: data.init_args {unknown} are not PrimitivesDataModule arguments; "
-            f"valid: {sorted(_init_params())}"
+            f"{path}: data.init_args {unknown} are not PrimitivesDataModule arguments; valid: {sorted(_init_params())}"
         )
     return dict(data)
 
@@ -188,8 +187,7 @@ def write_gifs(data: SequenceData, folder: Path, scale: int = 4, control_dt: flo
     for i, name in enumerate(names):
         u8 = np.clip((data.vision[i] + 1.0) * 127.5 + 0.5, 0, 255).astype(np.uint8)
         frames = [
-            Image.fromarray(f, mode="L").resize((f.shape[1] * scale, f.shape[0] * scale), Image.NEAREST)
-            for f in u8
+            Image.fromarray(f, mode="L").resize((f.shape[1] * scale, f.shape[0] * scale), Image.NEAREST) for f in u8
         ]
         path = folder / f"{name}.gif"
         frames[0].save(path, save_all=True, append_images=frames[1:], duration=int(control_dt * 1000), loop=0)
@@ -223,9 +221,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "prepare_s": t_prepare,
         "load_s": t_load,
     }
-    result["contact_sheet"] = contact_sheet(
-        train, out / "contact_sheet.png", ns.frames, dt, dm.config.mapping
-    )
+    result["contact_sheet"] = contact_sheet(train, out / "contact_sheet.png", ns.frames, dt, dm.config.mapping)
     if test is not None:
         result["test_sheet"] = test_sheet(test, train.names or [], out / "test_sheet.png")
         print(f"test: {test.num_sequences} x {test.length} frames: {test.names}")

@@ -65,5 +65,12 @@ def tiny_data_dir(tmp_path_factory) -> Path:
 
 def tiny_args(tmp: Path, data_dir: Path, *extra: str) -> list[str]:
     """Command-line arguments that run configs/tiny.yaml with logs under ``tmp`` and data in ``data_dir``."""
-    return ["--config", str(ROOT / "configs" / "tiny.yaml"), "--trainer.logger.init_args.save_dir",
-            str(tmp / "runs"), "--data.init_args.data_dir", str(data_dir), *extra]
+    return [
+        "--config",
+        str(ROOT / "configs" / "tiny.yaml"),
+        "--trainer.logger.init_args.save_dir",
+        str(tmp / "runs"),
+        "--data.init_args.data_dir",
+        str(data_dir),
+        *extra,
+    ]

@@ -39,7 +39,13 @@ def test_callbacks_skip_the_sanity_check_and_follow_their_period():
     trainer.sanity_checking = False
     assert due(trainer, 1)
     assert [due(SimpleNamespace(sanity_checking=False, current_epoch=e), 3) for e in range(6)] == [
-        False, False, True, False, False, True]
+        False,
+        False,
+        True,
+        False,
+        False,
+        True,
+    ]
 
 
 @pytest.mark.parametrize("cls", [GenerationCheck, InitialStatePCA, ERSEvaluation])

@@ -11,8 +11,9 @@ from hypothesis.extra.numpy import arrays
 
 from pvmdnn.codec import SoftmaxCodec
 
-angles_in_range = arrays(np.float64, st.tuples(st.integers(1, 5), st.integers(1, 3)),
-                         elements=st.floats(0.0, 120.0, allow_nan=False))
+angles_in_range = arrays(
+    np.float64, st.tuples(st.integers(1, 5), st.integers(1, 3)), elements=st.floats(0.0, 120.0, allow_nan=False)
+)
 
 
 @settings(max_examples=60, deadline=None)
@@ -58,8 +59,9 @@ def test_decode_of_a_blurred_prediction_lies_between_the_peaks():
     assert 40.0 < codec.decode(mix)[0] < 53.34
 
 
-@pytest.mark.parametrize(("kwargs", "match"), [({"units": 1}, "units"), ({"low": 5, "high": 5}, "high"),
-                                               ({"width": 0.0}, "width")])
+@pytest.mark.parametrize(
+    ("kwargs", "match"), [({"units": 1}, "units"), ({"low": 5, "high": 5}, "high"), ({"width": 0.0}, "width")]
+)
 def test_bad_codec_arguments(kwargs, match):
     with pytest.raises(ValueError, match=match):
         SoftmaxCodec(**kwargs)

@@ -23,8 +23,9 @@ def test_configs_exist():
 
 
 def test_ddp_overlay_sets_the_distributed_keys():
-    cli = ParseOnlyCLI(args=["--config", str(ROOT / "configs" / "paper.yaml"), "--config",
-                             str(ROOT / "configs" / "ddp.yaml")])
+    cli = ParseOnlyCLI(
+        args=["--config", str(ROOT / "configs" / "paper.yaml"), "--config", str(ROOT / "configs" / "ddp.yaml")]
+    )
     assert cli.config.trainer.strategy == "ddp" and cli.config.trainer.num_nodes == 1
     assert cli.config.trainer.max_epochs == 40000  # the base config is kept
 

@@ -13,11 +13,27 @@ from pvmdnn.evaluation import CONDITIONS, METRICS
 
 
 def test_two_process_ddp_fit_validate_and_test(tmp_path, tiny_data_dir):
-    args = tiny_args(tmp_path, tiny_data_dir, "--trainer.strategy", "ddp", "--trainer.devices", "2",
-                     "--trainer.max_epochs", "4", "--trainer.check_val_every_n_epoch", "2")
+    args = tiny_args(
+        tmp_path,
+        tiny_data_dir,
+        "--trainer.strategy",
+        "ddp",
+        "--trainer.devices",
+        "2",
+        "--trainer.max_epochs",
+        "4",
+        "--trainer.check_val_every_n_epoch",
+        "2",
+    )
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "fit.py"), *args], cwd=tmp_path, env=env,
-                          capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "fit.py"), *args],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     runs = sorted((tmp_path / "runs" / "tiny").glob("version_*"))
     assert len(runs) == 1, runs  # rank 0 alone logs

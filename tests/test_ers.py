@@ -26,14 +26,15 @@ def smooth_sequences(n: int, length: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Moving gratings (n, T, 12, 16) in (-1, 1); softmax codes of two smooth joint angles (n, T, 2, 10)."""
     t = torch.arange(length, dtype=torch.float32)
     yy, xx = torch.meshgrid(torch.linspace(-1, 1, 12), torch.linspace(-1, 1, 16), indexing="ij")
-    vision = torch.stack([
-        0.8 * torch.sin(3 * xx * (1 + 0.3 * i) + 2 * yy + 0.5 * (1 + 0.5 * i) * t.view(-1, 1, 1))
-        for i in range(n)
-    ])
-    angles = torch.stack([
-        torch.stack([60 + 40 * torch.sin(0.4 * (1 + 0.3 * i) * t), 60 + 40 * torch.cos(0.3 * t + i)], -1)
-        for i in range(n)
-    ])  # (n, T, 2) degrees
+    vision = torch.stack(
+        [0.8 * torch.sin(3 * xx * (1 + 0.3 * i) + 2 * yy + 0.5 * (1 + 0.5 * i) * t.view(-1, 1, 1)) for i in range(n)]
+    )
+    angles = torch.stack(
+        [
+            torch.stack([60 + 40 * torch.sin(0.4 * (1 + 0.3 * i) * t), 60 + 40 * torch.cos(0.3 * t + i)], -1)
+            for i in range(n)
+        ]
+    )  # (n, T, 2) degrees
     refs = torch.linspace(0, 120, 10)
     motor = torch.softmax(-((angles.unsqueeze(-1) - refs) ** 2) / (2 * (120 / 9) ** 2), -1)
     return vision, motor
@@ -76,7 +77,7 @@ def test_ers_lowers_window_error(trained):
     # the closed loop from the neutral states u = 0 over the same window.
     with torch.no_grad():
         r = net.rollout(net.neutral_initial_internal(1), w, "closed", vision[:1], motor[:1])
-    e_v, e_p = prediction_errors(r, vision[:1, 1:w + 1], motor[:1, 1:w + 1])
+    e_v, e_p = prediction_errors(r, vision[:1, 1 : w + 1], motor[:1, 1 : w + 1])
     assert res.window_error[0, w] < 0.5 * (e_v + e_p)[0]
     # The weighted error is the sum of the unweighted components for "both".
     torch.testing.assert_close(res.window_error, res.window_vision_error + res.window_motor_error)
@@ -140,11 +141,11 @@ def test_batched_equals_one_by_one(trained, dtype, atol):
     ers = ErrorRegression(net, small_config(modality="vision"))
     batched = ers.run(vision, motor, steps=6)
     for i in range(N_SEQ):
-        one = ers.run(vision[i:i + 1], motor[i:i + 1], steps=6)
+        one = ers.run(vision[i : i + 1], motor[i : i + 1], steps=6)
         for name in ("vision", "motor", "window_error", "window_error_initial"):
-            torch.testing.assert_close(getattr(batched, name)[i:i + 1], getattr(one, name), rtol=0, atol=atol)
+            torch.testing.assert_close(getattr(batched, name)[i : i + 1], getattr(one, name), rtol=0, atol=atol)
         for k, x in one.activations.items():
-            torch.testing.assert_close(batched.activations[k][i:i + 1], x, rtol=0, atol=atol)
+            torch.testing.assert_close(batched.activations[k][i : i + 1], x, rtol=0, atol=atol)
 
 
 def test_two_conditions_in_one_batch(trained):
@@ -156,8 +157,8 @@ def test_two_conditions_in_one_batch(trained):
     assert both.weights.tolist() == [[1.0, 0.0], [0.0, 1.0]]
     for i, cond in enumerate(("vision", "motor")):
         alone = ers.run(v[:1], m[:1], steps=6, modality=cond)
-        torch.testing.assert_close(both.vision[i:i + 1], alone.vision, rtol=0, atol=1e-10)
-        torch.testing.assert_close(both.window_error[i:i + 1], alone.window_error, rtol=0, atol=1e-10)
+        torch.testing.assert_close(both.vision[i : i + 1], alone.vision, rtol=0, atol=1e-10)
+        torch.testing.assert_close(both.window_error[i : i + 1], alone.window_error, rtol=0, atol=1e-10)
     assert not torch.allclose(both.vision[0], both.vision[1])
 
 
@@ -184,15 +185,15 @@ def test_keep_moments_and_progress(trained):
     calls = []
     fresh = ErrorRegression(net, small_config()).run(vision[:1], motor[:1], steps=5)
     kept = ErrorRegression(net, small_config(keep_moments=True)).run(
-        vision[:1], motor[:1], steps=5, progress=lambda t, n, e: calls.append((t, n, e.shape)))
+        vision[:1], motor[:1], steps=5, progress=lambda t, n, e: calls.append((t, n, e.shape))
+    )
     assert calls == [(t, 5, (1,)) for t in range(5)]
     torch.testing.assert_close(kept.vision[:, :2], fresh.vision[:, :2])  # t=0 no update; t=1 first Adam
     assert not torch.allclose(kept.vision[:, 2:], fresh.vision[:, 2:])
     assert torch.isfinite(kept.window_error).all()
 
 
-@pytest.mark.parametrize("modality,external,closed",
-                         [("vision", "vision", "motor"), ("motor", "motor", "vision")])
+@pytest.mark.parametrize("modality,external,closed", [("vision", "vision", "motor"), ("motor", "motor", "vision")])
 def test_entrainment_uses_only_the_named_modality(trained, modality, external, closed):
     net, vision, motor = trained
     inputs = {"vision": vision, "motor": motor}
@@ -218,19 +219,22 @@ def test_entrainment_uses_only_the_named_modality(trained, modality, external, c
     torch.testing.assert_close(base.vision, r.vision)
 
 
-@pytest.mark.parametrize("kwargs,key", [
-    ({"window": 0}, "window"),
-    ({"window": 2.5}, "window"),
-    ({"iterations": 0}, "iterations"),
-    ({"lr": 0.0}, "lr"),
-    ({"lr": -1.0}, "lr"),
-    ({"lr": math.nan}, "lr"),
-    ({"modality": "touch"}, "modality"),
-    ({"vision_weight": -1.0}, "vision_weight"),
-    ({"motor_weight": math.inf}, "motor_weight"),
-    ({"window_start_activation": "relu"}, "window_start_activation"),
-    ({"unobserved_first_input": "zeros"}, "unobserved_first_input"),
-])
+@pytest.mark.parametrize(
+    "kwargs,key",
+    [
+        ({"window": 0}, "window"),
+        ({"window": 2.5}, "window"),
+        ({"iterations": 0}, "iterations"),
+        ({"lr": 0.0}, "lr"),
+        ({"lr": -1.0}, "lr"),
+        ({"lr": math.nan}, "lr"),
+        ({"modality": "touch"}, "modality"),
+        ({"vision_weight": -1.0}, "vision_weight"),
+        ({"motor_weight": math.inf}, "motor_weight"),
+        ({"window_start_activation": "relu"}, "window_start_activation"),
+        ({"unobserved_first_input": "zeros"}, "unobserved_first_input"),
+    ],
+)
 def test_config_validation(kwargs, key):
     with pytest.raises(ValueError, match=key):
         ERSConfig(**kwargs)

@@ -18,17 +18,24 @@ ROOT = Path(__file__).resolve().parents[1]
 
 CONFIGS = {
     # V_F 9x11 (odd: padded and masked blocks), V_M 4x5 (output_padding 1), s2 = 1
-    "tiny": dict(image_size=(11, 13), visual=VisualPathwayConfig(channels=(2, 2, 3), kernels=(3, 2, 3),
-                                                                 strides=(1, 2, 1)),
-                 proprio=ProprioceptivePathwayConfig(units=(5, 4, 3))),
+    "tiny": dict(
+        image_size=(11, 13),
+        visual=VisualPathwayConfig(channels=(2, 2, 3), kernels=(3, 2, 3), strides=(1, 2, 1)),
+        proprio=ProprioceptivePathwayConfig(units=(5, 4, 3)),
+    ),
     # even sizes: exact blocks
-    "even": dict(image_size=(12, 16), visual=VisualPathwayConfig(channels=(2, 3, 4), kernels=(3, 4, 3)),
-                 proprio=ProprioceptivePathwayConfig(units=(5, 4, 3))),
+    "even": dict(
+        image_size=(12, 16),
+        visual=VisualPathwayConfig(channels=(2, 3, 4), kernels=(3, 4, 3)),
+        proprio=ProprioceptivePathwayConfig(units=(5, 4, 3)),
+    ),
     # strided input layer, 3x3 recurrent kernels, 5 softmax units
-    "strided": dict(image_size=(15, 17), softmax_units=5,
-                    visual=VisualPathwayConfig(channels=(2, 3, 2), kernels=(3, 3, 2), strides=(2, 2, 1),
-                                               recurrent_kernel=3),
-                    proprio=ProprioceptivePathwayConfig(units=(5, 4, 3))),
+    "strided": dict(
+        image_size=(15, 17),
+        softmax_units=5,
+        visual=VisualPathwayConfig(channels=(2, 3, 2), kernels=(3, 3, 2), strides=(2, 2, 1), recurrent_kernel=3),
+        proprio=ProprioceptivePathwayConfig(units=(5, 4, 3)),
+    ),
 }
 
 
@@ -62,8 +69,9 @@ def run(net: PVMDNN, impl: str, mode: str, steps: int, vision, motor, init, reco
     u0 = {k: x.clone().requires_grad_(True) for k, x in init.items()}
     initial = u0 if state_v is None else State(u0, state_v(u0))
     r = net.rollout(initial, steps, mode, vision, motor, record)
-    e_v, e_p = prediction_errors(r, torch.tanh(3 * vision.detach()[:, 1:steps + 1]),
-                                 torch.softmax(2 * motor.detach()[:, 1:steps + 1], -1))
+    e_v, e_p = prediction_errors(
+        r, torch.tanh(3 * vision.detach()[:, 1 : steps + 1]), torch.softmax(2 * motor.detach()[:, 1 : steps + 1], -1)
+    )
     loss = (e_v + 0.7 * e_p).sum()
     for i, k in enumerate(record):
         loss = loss + 0.1 * (i + 1) * r.activations[k].sin().sum() + 0.01 * r.internal[k].pow(2).sum()
@@ -97,7 +105,7 @@ def assert_close(ref: dict, got: dict, rtol: float, atol: float, what: str) -> N
 @pytest.mark.parametrize("mode", MODES)
 @pytest.mark.parametrize("layout", ["nchw", "channels_last"])
 def test_fast_matches_reference_tiny(kind, mode, layout, monkeypatch):
-    monkeypatch.setattr(fast, "CHANNELS_LAST_MIN_BATCH", 1 if layout == "channels_last" else 10 ** 9)
+    monkeypatch.setattr(fast, "CHANNELS_LAST_MIN_BATCH", 1 if layout == "channels_last" else 10**9)
     net = make_net(kind)
     vision, motor, init = make_inputs(net, batch=2, steps=6)
     ref = run(net, "reference", mode, 6, vision, motor, init)
@@ -145,10 +153,26 @@ def test_state_with_context_activations():
     """A State whose v is not tanh(u) (ERS window starts): both u and v are inputs."""
     net = make_net("even")
     vision, motor, init = make_inputs(net, batch=2, steps=4)
-    ref = run(net, "reference", "closed", 4, vision, motor, init, state_v=lambda u: {
-        k: context_activation(x) for k, x in u.items()})
-    got = run(net, "fast", "closed", 4, vision, motor, init, state_v=lambda u: {
-        k: context_activation(x) for k, x in u.items()})
+    ref = run(
+        net,
+        "reference",
+        "closed",
+        4,
+        vision,
+        motor,
+        init,
+        state_v=lambda u: {k: context_activation(x) for k, x in u.items()},
+    )
+    got = run(
+        net,
+        "fast",
+        "closed",
+        4,
+        vision,
+        motor,
+        init,
+        state_v=lambda u: {k: context_activation(x) for k, x in u.items()},
+    )
     assert_close(ref[0], got[0], 1e-10, 1e-12, "output")
     assert_close(ref[1], got[1], 1e-10, 1e-12, "grad")
 
@@ -200,8 +224,10 @@ def test_no_grad_rollout_and_continuation():
         r1 = net.rollout(u0, 3, "open", vision, motor)
         r2 = net.rollout(r1.final, 4, "closed", vision[:, 3:], motor[:, 3:], record=("VS",))
         (r2.vision.pow(2).sum() + r2.activations["VS"].sum() + r2.motor_log.sum()).backward()
-        outs[impl] = ({"vision": a.vision, "motor_log": a.motor_log, **{k: a.activations[k] for k in LAYERS}},
-                      {k: u0[k].grad for k in LAYERS})
+        outs[impl] = (
+            {"vision": a.vision, "motor_log": a.motor_log, **{k: a.activations[k] for k in LAYERS}},
+            {k: u0[k].grad for k in LAYERS},
+        )
     assert_close(outs["reference"][0], outs["fast"][0], 1e-10, 1e-12, "no-grad rollout")
     assert_close(outs["reference"][1], outs["fast"][1], 1e-10, 1e-12, "continued gradient")
 
@@ -246,5 +272,9 @@ def test_deepcopied_network():
     other.impl = "fast"
     vision, motor, init = make_inputs(net, batch=2, steps=3)
     with torch.no_grad():
-        torch.testing.assert_close(other.rollout(init, 3, "closed", vision, motor).vision,
-                                   net.rollout(init, 3, "closed", vision, motor).vision, rtol=1e-10, atol=1e-12)
+        torch.testing.assert_close(
+            other.rollout(init, 3, "closed", vision, motor).vision,
+            net.rollout(init, 3, "closed", vision, motor).vision,
+            rtol=1e-10,
+            atol=1e-12,
+        )

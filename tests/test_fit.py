@@ -80,8 +80,7 @@ def test_callbacks_and_trainer_test_log_their_tags(tiny_run):
     scalars = set(acc.Tags()["scalars"])
     expected = {f"val/gen/{m}" for m in ("vision_mse", "joint_rmse_deg", "mean_frame_mse")}
     for layer in ("VS", "PS"):
-        expected |= {f"val/pca/{layer}/{m}" for m in ("explained_variance_pc1", "explained_variance_pc2",
-                                                      "silhouette")}
+        expected |= {f"val/pca/{layer}/{m}" for m in ("explained_variance_pc1", "explained_variance_pc2", "silhouette")}
     for condition in CONDITIONS:
         for metric in METRICS:
             expected |= {f"val/ers/{condition}/{metric}", f"test/{condition}/{metric}"}

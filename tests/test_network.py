@@ -137,8 +137,7 @@ def test_table1_shapes_and_initial_state_count():
 
 @pytest.mark.parametrize(
     ("mode", "vision_follows", "motor_follows"),
-    [("closed", False, False), ("open", True, True), ("vision_external", True, False),
-     ("motor_external", False, True)],
+    [("closed", False, False), ("open", True, True), ("vision_external", True, False), ("motor_external", False, True)],
 )
 def test_modes_feed_back_or_take_external_inputs(tiny_net, mode, vision_follows, motor_follows):
     vision, motor, _ = smooth_sequences(2, 6, TINY_IMAGE)

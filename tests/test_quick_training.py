@@ -13,12 +13,26 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 def test_quick_config_losses_fall_and_ers_beats_entrainment(tmp_path):
     from test_fit import load_fit_script
 
-    cli = load_fit_script().main([
-        "--config", str(ROOT / "configs" / "quick.yaml"), "--trainer.logger.init_args.save_dir", str(tmp_path / "runs"),
-        "--data.init_args.data_dir", str(tmp_path / "data"), "--trainer.max_epochs", "150",
-        "--model.init_args.ers.window", "10", "--model.init_args.ers.iterations", "5",
-        "--model.init_args.test_steps", "60", "--trainer.enable_progress_bar", "false",
-    ])
+    cli = load_fit_script().main(
+        [
+            "--config",
+            str(ROOT / "configs" / "quick.yaml"),
+            "--trainer.logger.init_args.save_dir",
+            str(tmp_path / "runs"),
+            "--data.init_args.data_dir",
+            str(tmp_path / "data"),
+            "--trainer.max_epochs",
+            "150",
+            "--model.init_args.ers.window",
+            "10",
+            "--model.init_args.ers.iterations",
+            "5",
+            "--model.init_args.test_steps",
+            "60",
+            "--trainer.enable_progress_bar",
+            "false",
+        ]
+    )
     acc = EventAccumulator(str(Path(cli.trainer.logger.log_dir)))
     acc.Reload()
     loss = [e.value for e in acc.Scalars("train/loss")]

@@ -28,8 +28,9 @@ FIT = str(ROOT / "scripts" / "fit.py")
 
 
 def run_fit(cwd: Path, args: list[str], timeout: int = 300) -> subprocess.CompletedProcess:
-    proc = subprocess.run([sys.executable, FIT, *args], cwd=cwd, env=ENV, capture_output=True, text=True,
-                          timeout=timeout)
+    proc = subprocess.run(
+        [sys.executable, FIT, *args], cwd=cwd, env=ENV, capture_output=True, text=True, timeout=timeout
+    )
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
     return proc
 
@@ -48,8 +49,13 @@ def test_sigkill_mid_training_then_resume_matches_an_uninterrupted_run(tmp_path,
     # The same run, killed with SIGKILL once a few epochs are checkpointed.
     crash = tmp_path / "crash"
     crash.mkdir()
-    proc = subprocess.Popen([sys.executable, FIT, *tiny_args(crash, tiny_data_dir, *common)], cwd=crash, env=ENV,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [sys.executable, FIT, *tiny_args(crash, tiny_data_dir, *common)],
+        cwd=crash,
+        env=ENV,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     last = crash / "runs" / "tiny" / "version_0" / "checkpoints" / "last.ckpt"
     deadline = time.time() + 240
     while time.time() < deadline and proc.poll() is None:
@@ -131,8 +137,10 @@ class PoisonWeights(L.Callback):
 
 @pytest.mark.parametrize(
     ("when", "match"),
-    [("start", r"train: E_V became nan at epoch 5, global step 5"),
-     ("end", r"refusing to save a checkpoint at epoch 5: non-finite values in \['network.visual.k_in'\]")],
+    [
+        ("start", r"train: E_V became nan at epoch 5, global step 5"),
+        ("end", r"refusing to save a checkpoint at epoch 5: non-finite values in \['network.visual.k_in'\]"),
+    ],
 )
 def test_nan_stops_training_and_keeps_the_good_checkpoints(tmp_path, tiny_data_dir, when, match):
     cli_args = tiny_args(tmp_path, tiny_data_dir, "--trainer.max_epochs", "20", "--test_after_fit", "false")
@@ -154,8 +162,18 @@ def test_a_checkpoint_of_other_sizes_is_refused_clearly(tmp_path, tiny_data_dir)
     ckpt = tmp_path / "runs" / "tiny" / "version_0" / "checkpoints" / "last.ckpt"
     from pvmdnn.cli import PVMDNNCLI
 
-    cli = PVMDNNCLI(args=tiny_args(tmp_path, tiny_data_dir, "--model.init_args.visual.channels", "[3, 3, 4]",
-                                   "--trainer.max_epochs", "3", "--test_after_fit", "false"))
+    cli = PVMDNNCLI(
+        args=tiny_args(
+            tmp_path,
+            tiny_data_dir,
+            "--model.init_args.visual.channels",
+            "[3, 3, 4]",
+            "--trainer.max_epochs",
+            "3",
+            "--test_after_fit",
+            "false",
+        )
+    )
     with pytest.raises(ValueError, match=r"other sizes:\n  visual: checkpoint .*channels.*\[2, 3, 4\]"):
         cli.trainer.fit(cli.model, datamodule=cli.datamodule, ckpt_path=str(ckpt))
     assert torch.load(ckpt, weights_only=False)["epoch"] == 0  # the old checkpoint is untouched

@@ -28,8 +28,9 @@ def run_dir(tmp_path_factory, tiny_data_dir) -> Path:
 
 
 def test_test_script_prints_a_table_of_all_conditions(run_dir, capsys):
-    metrics = script("test").main(["--config", str(run_dir / "config.yaml"), "--ckpt_path",
-                                   str(run_dir / "checkpoints" / "last.ckpt")])
+    metrics = script("test").main(
+        ["--config", str(run_dir / "config.yaml"), "--ckpt_path", str(run_dir / "checkpoints" / "last.ckpt")]
+    )
     out = capsys.readouterr().out
     for condition in CONDITIONS:
         assert condition in out
@@ -39,9 +40,22 @@ def test_test_script_prints_a_table_of_all_conditions(run_dir, capsys):
 
 
 def test_ers_script_writes_figures_and_a_gif(run_dir, tmp_path, capsys):
-    scores = script("ers").main(["--config", str(run_dir / "config.yaml"), "--ckpt_path",
-                                 str(run_dir / "checkpoints" / "last.ckpt"), "--window", "4", "--iterations", "2",
-                                 "--steps", "12", "--out", str(tmp_path)])
+    scores = script("ers").main(
+        [
+            "--config",
+            str(run_dir / "config.yaml"),
+            "--ckpt_path",
+            str(run_dir / "checkpoints" / "last.ckpt"),
+            "--window",
+            "4",
+            "--iterations",
+            "2",
+            "--steps",
+            "12",
+            "--out",
+            str(tmp_path),
+        ]
+    )
     assert set(scores) == {"vision_mse", "joint_rmse_deg", "recognition_acc", "gesture_type_acc"}
     assert "step 12/12" in capsys.readouterr().out  # progress
     for name in ("fig3_ers_vision.png", "fig4_ers_vision.png"):
@@ -51,8 +65,22 @@ def test_ers_script_writes_figures_and_a_gif(run_dir, tmp_path, capsys):
 
 
 def test_report_script_writes_results_and_figures(run_dir, tmp_path):
-    script("report").main(["--run", str(run_dir), "--ckpt", "last", "--out", str(tmp_path), "--window", "4",
-                           "--iterations", "2", "--steps", "10"])
+    script("report").main(
+        [
+            "--run",
+            str(run_dir),
+            "--ckpt",
+            "last",
+            "--out",
+            str(tmp_path),
+            "--window",
+            "4",
+            "--iterations",
+            "2",
+            "--steps",
+            "10",
+        ]
+    )
     results = json.loads((tmp_path / "results.json").read_text())
     assert set(results["experiment2"]) == set(CONDITIONS)
     assert results["experiment1"]["mean_frame_mse"] > 0

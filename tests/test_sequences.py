@@ -13,8 +13,13 @@ from datamodules import DataFileError, SequenceDataModule, load_sequences, save_
 @pytest.fixture
 def good(tmp_path):
     vision, motor, joints = smooth_sequences(3, 6, (12, 16))
-    arrays = {"vision": vision, "motor": motor, "joints": joints, "names": np.array(["a", "b", "c"]),
-              "gesture": np.array(["left", "right", "both"])}
+    arrays = {
+        "vision": vision,
+        "motor": motor,
+        "joints": joints,
+        "names": np.array(["a", "b", "c"]),
+        "gesture": np.array(["left", "right", "both"]),
+    }
     return tmp_path, arrays
 
 
@@ -23,7 +28,12 @@ def test_round_trip_and_sizes(good):
     path = save_sequences(tmp / "d.npz", sidecar={"seed": 1}, **arrays)
     data = load_sequences(path)
     assert (data.num_sequences, data.length, data.image_size, data.num_joints, data.softmax_units) == (
-        3, 6, (12, 16), 2, 10)
+        3,
+        6,
+        (12, 16),
+        2,
+        10,
+    )
     np.testing.assert_array_equal(data.idxd, [0, 1, 2])
     assert data.names == ["a", "b", "c"] and data.gesture == ["left", "right", "both"]
     assert (tmp / "d.json").read_text().strip().startswith("{")

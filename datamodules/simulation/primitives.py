@@ -221,26 +221,21 @@ class PrimitiveConfig:
             a = getattr(self, amp)
             if a < 0 or self.home_angle - a < lo or self.home_angle + a > hi:
                 raise ValueError(
-                    f"home_angle ({self.home_angle}) +- {amp} ({a}) must stay within the elbow "
-                    f"range {lo}-{hi}"
+                    f"home_angle ({self.home_angle}) +- {amp} ({a}) must stay within the elbow range {lo}-{hi}"
                 )
         if self.image_height < 8 or self.image_width < 8:
             raise ValueError(f"image size must be at least 8x8, got {self.image_height}x{self.image_width}")
         if self.timestep <= 0 or self.control_dt < self.timestep:
             raise ValueError(f"need 0 < timestep ({self.timestep}) <= control_dt ({self.control_dt})")
         if abs(self.control_dt / self.timestep - round(self.control_dt / self.timestep)) > 1e-6:
-            raise ValueError(
-                f"control_dt ({self.control_dt}) must be a multiple of timestep ({self.timestep})"
-            )
+            raise ValueError(f"control_dt ({self.control_dt}) must be a multiple of timestep ({self.timestep})")
         if self.num_test_sequences < 0 or self.test_segments < 1:
             raise ValueError(
                 f"need num_test_sequences >= 0 and test_segments >= 1, got {self.num_test_sequences}, "
                 f"{self.test_segments}"
             )
         if self.noise_std < 0 or self.time_jitter < 0:
-            raise ValueError(
-                f"noise_std and time_jitter must be >= 0, got {self.noise_std}, {self.time_jitter}"
-            )
+            raise ValueError(f"noise_std and time_jitter must be >= 0, got {self.noise_std}, {self.time_jitter}")
         SoftmaxCodec(self.codec_low, self.codec_high, self.codec_units, self.codec_width)
 
     # ------------------------------------------------------------------ derived
@@ -315,9 +310,7 @@ def wave(
     return home + amplitude * envelope * np.sin(2 * np.pi * (t - start) / period)
 
 
-def primitive_targets(
-    primitive: Primitive | str, cfg: PrimitiveConfig, t: np.ndarray | None = None
-) -> np.ndarray:
+def primitive_targets(primitive: Primitive | str, cfg: PrimitiveConfig, t: np.ndarray | None = None) -> np.ndarray:
     """Planned elbow angles of a primitive in the learner's frame.
 
     Args:
@@ -377,9 +370,7 @@ def time_warp(length: int, jitter: float, rng: np.random.Generator) -> np.ndarra
     return t + z[0] * np.sin(np.pi * u) + z[1] * np.sin(2 * np.pi * u)
 
 
-def ers_segment_order(
-    num_primitives: int, num_sequences: int, segments: int, rng: np.random.Generator
-) -> np.ndarray:
+def ers_segment_order(num_primitives: int, num_sequences: int, segments: int, rng: np.random.Generator) -> np.ndarray:
     """Primitive indices of the test segments: seeded permutations, concatenated as needed.
 
     With 16 primitives, 4 sequences and 4 segments every primitive appears exactly once.
@@ -546,9 +537,7 @@ def simulate_test(cfg: PrimitiveConfig) -> dict[str, np.ndarray]:
     }
 
 
-def _sidecar(
-    cfg: PrimitiveConfig, split: str, arrays: dict[str, np.ndarray], seconds: float
-) -> dict[str, Any]:
+def _sidecar(cfg: PrimitiveConfig, split: str, arrays: dict[str, np.ndarray], seconds: float) -> dict[str, Any]:
     import mujoco
 
     return {
