@@ -2,7 +2,8 @@
 # training (see docs/results.md for what it reaches). ERS settings are cheaper than the paper.
 seed_everything: 0
 trainer:
-  max_epochs: 400
+  max_epochs: 1200
+  max_time: "00:00:20:00"        # stop after 20 minutes whatever the epoch (days:hours:minutes:seconds)
   accelerator: auto
   devices: 1
   inference_mode: false          # ERS in trainer.test needs gradients
@@ -46,8 +47,9 @@ model:
     optimizer:
       class_path: torch.optim.Adam
       init_args:
-        lr: 0.003
+        lr: 0.01
     image_log_every_n_epochs: 50
+    motor_weight: 50.0           # w_P: E_P has 20 units a step against E_V's 3072 pixels (docs/results.md)
     ers: {window: 10, iterations: 10, lr: 0.1}   # cheaper than the paper's W=30 / 50 iterations
     test_steps: null                             # every step of the 4 ERS test sequences
 data:
