@@ -110,6 +110,10 @@ class ERSConfig:
             s > 0 (see the module docstring); s = 0 always uses tanh(U_0).
         unobserved_first_input: ``"prediction"`` or ``"observation"``: the window's first input
             for a modality whose error is not minimised (see the module docstring).
+        layers: The context layers whose window initial states U_{t-W} are optimised (the paper:
+            all six). The others follow the warm-started trajectory unchanged; e.g. leaving out
+            V_F and V_M keeps Adam's per-element steps from moving 15,432 visual states that
+            barely affect E_P when only proprioception is observed.
     """
 
     window: int = 30
@@ -122,6 +126,7 @@ class ERSConfig:
     betas: tuple[float, float] = (0.9, 0.999)
     window_start_activation: Literal["context", "tanh"] = "context"
     unobserved_first_input: Literal["prediction", "observation"] = "prediction"
+    layers: tuple[str, ...] = LAYERS
 
     def __post_init__(self) -> None:
         self.window = _integer_at_least("ers.window (W)", self.window, 1)
@@ -141,6 +146,9 @@ class ERSConfig:
             raise ValueError(
                 f"ers.window_start_activation must be 'context' or 'tanh', got {self.window_start_activation!r}"
             )
+        self.layers = tuple(self.layers)
+        if not self.layers or any(k not in LAYERS for k in self.layers):
+            raise ValueError(f"ers.layers must be a non-empty subset of {LAYERS}, got {self.layers!r}")
         if self.unobserved_first_input not in ("prediction", "observation"):
             raise ValueError(
                 f"ers.unobserved_first_input must be 'prediction' or 'observation', got {self.unobserved_first_input!r}"
@@ -408,7 +416,10 @@ class ErrorRegression:
         batch = vision.shape[0]
         big_w = cfg.window
         # Leaf tensors U_s (layer -> (B, *shape)): the only thing the optimiser touches.
-        params = {k: x.detach().clone().requires_grad_(True) for k, x in net.neutral_initial_internal(batch).items()}
+        params = {
+            k: x.detach().clone().requires_grad_(k in cfg.layers)
+            for k, x in net.neutral_initial_internal(batch).items()
+        }
         observed = (w > 0).view(batch, 2, 1, 1)  # [:, 0] masks (B, H, W) frames, [:, 1] (B, D, S) codes
         feed_prediction = cfg.unobserved_first_input == "prediction"
         first_v, first_m = vision[:, 0], motor[:, 0]  # inputs of the window's first step
@@ -432,7 +443,7 @@ class ErrorRegression:
                         first_m = torch.where(observed[:, 1], first_m, prev.motor[:, 0])
                 start = s
             if optimizer is None or not cfg.keep_moments:
-                optimizer = torch.optim.Adam(list(params.values()), lr=cfg.lr, betas=cfg.betas)
+                optimizer = torch.optim.Adam([params[k] for k in cfg.layers], lr=cfg.lr, betas=cfg.betas)
             v_in, m_in = first_v.unsqueeze(1), first_m.unsqueeze(1)  # (B, 1, H, W), (B, 1, D, S)
             target_v, target_m = vision[:, s + 1 : t + 1], motor[:, s + 1 : t + 1]  # frames s+1..t
             clean_v = torch.where(observed[:, 0, None], target_v, 0.0)  # (B, n, H, W)

@@ -37,6 +37,7 @@ def parse(argv: list[str] | None) -> tuple[argparse.Namespace, list[str]]:
     p.add_argument("--window", type=int, default=30)
     p.add_argument("--iterations", type=int, default=50)
     p.add_argument("--lr", type=float, default=0.1)
+    p.add_argument("--layers", nargs="+", default=None, help="layers whose U_{t-W} ERS optimises (default: all)")
     p.add_argument("--steps", type=int, default=None, help="ERS time steps (default: the whole sequence)")
     p.add_argument("--out", default="ers_out")
     return p.parse_known_args(argv)
@@ -69,7 +70,12 @@ def main(argv: list[str] | None = None) -> dict:
         raise SystemExit(f"--sequence {opts.sequence}: the file has {data.num_sequences} sequences")
     ds = SequenceDataset(data, codec)
     batch = {k: v.unsqueeze(0) for k, v in ds[opts.sequence].items()}
-    config = ERSConfig(window=opts.window, iterations=opts.iterations, lr=opts.lr)
+    config = ERSConfig(
+        window=opts.window,
+        iterations=opts.iterations,
+        lr=opts.lr,
+        **({"layers": tuple(opts.layers)} if opts.layers else {}),
+    )
     train = dm.training_batch()
     target = recognition_target(net, train, dm.sequence_info["gesture"], layers=("VS", "PS"))
     steps = opts.steps or batch["vision"].shape[1] - 1

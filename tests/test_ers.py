@@ -233,6 +233,8 @@ def test_entrainment_uses_only_the_named_modality(trained, modality, external, c
         ({"motor_weight": math.inf}, "motor_weight"),
         ({"window_start_activation": "relu"}, "window_start_activation"),
         ({"unobserved_first_input": "zeros"}, "unobserved_first_input"),
+        ({"layers": ()}, "layers"),
+        ({"layers": ("VS", "VX")}, "layers"),
     ],
 )
 def test_config_validation(kwargs, key):
@@ -291,3 +293,19 @@ def test_works_under_no_grad(trained):
     with torch.no_grad():
         res = ers.run(vision[:1], motor[:1], steps=4)
     assert (res.window_error[:, 1:] < res.window_error_initial[:, 1:]).all()
+
+
+def test_only_the_chosen_layers_initial_states_are_optimised(trained):
+    net, vision, motor = trained
+    steps = 4  # t < W: the window never slides, so unoptimised layers stay at the neutral U_0 = 0
+    res = ErrorRegression(net, small_config(window=6, modality="motor", layers=("VS", "PS"))).run(
+        vision[:1], motor[:1], steps=steps
+    )
+    final = res.final_window_initial
+    for k in ("VF", "VM", "PF", "PM"):
+        assert torch.equal(final[k], torch.zeros_like(final[k])), k
+    for k in ("VS", "PS"):
+        assert final[k].abs().sum() > 0, k
+    assert (res.window_error[:, 1:] <= res.window_error_initial[:, 1:] + 1e-4).all()
+    everything = ErrorRegression(net, small_config(window=6, modality="motor")).run(vision[:1], motor[:1], steps=steps)
+    assert everything.final_window_initial["VM"].abs().sum() > 0  # the default optimises all six
