@@ -5,6 +5,8 @@ from __future__ import annotations
 import lightning as L
 import torch
 
+from pvmdnn.evaluation import outside_inference_mode
+
 
 def due(trainer: L.Trainer, every_n_epochs: int) -> bool:
     """True on validation epochs the callback should run on (never during the sanity check)."""
@@ -18,8 +20,7 @@ def figure_writers(trainer: L.Trainer) -> list:
 
 def first_batch(loader, device: torch.device) -> dict[str, torch.Tensor]:
     """The first batch of a loader, on ``device`` and outside inference mode."""
-    with torch.inference_mode(False):
-        return {k: v.clone().to(device) for k, v in next(iter(loader)).items()}
+    return outside_inference_mode(next(iter(loader)), device)
 
 
 def check_period(name: str, every_n_epochs: int) -> int:

@@ -7,7 +7,7 @@ import torch
 
 from callbacks._common import check_period, due, first_batch
 from pvmdnn.ers import ERSConfig
-from pvmdnn.evaluation import CONDITIONS, experiment2_scores, recognition_target
+from pvmdnn.evaluation import CONDITIONS, experiment2_scores, outside_inference_mode, recognition_target
 
 
 class ERSEvaluation(L.Callback):
@@ -49,8 +49,8 @@ class ERSEvaluation(L.Callback):
         dm = trainer.datamodule
         test = first_batch(dm.test_dataloader(), pl_module.device)
         test = {k: v[: self.num_sequences] for k, v in test.items()}
+        train = outside_inference_mode(dm.training_batch(), pl_module.device)
         with torch.inference_mode(False):
-            train = {k: v.clone().to(pl_module.device) for k, v in dm.training_batch().items()}
             target = recognition_target(pl_module.network, train, dm.sequence_info["gesture"])
             scores, _ = experiment2_scores(
                 pl_module.network, pl_module.codec, test, self.config, target, self.conditions, self.steps

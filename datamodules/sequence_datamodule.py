@@ -31,14 +31,18 @@ class SequenceDataset(Dataset):
     def __len__(self) -> int:
         return self.data.num_sequences
 
-    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+    def as_batch(self) -> dict[str, torch.Tensor]:
+        """Every sequence at once, as a collated batch would hold them: (N, L, ...) tensors."""
         return {
-            "vision": self.vision[i],
-            "motor": self.motor[i],
-            "joints": self.joints[i],
-            "idxd": self.idxd[i],
-            "labels": self.labels[i],
+            "vision": self.vision,
+            "motor": self.motor,
+            "joints": self.joints,
+            "idxd": self.idxd,
+            "labels": self.labels,
         }
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        return {k: v[i] for k, v in self.as_batch().items()}
 
 
 class SequenceDataModule(L.LightningDataModule):
@@ -130,8 +134,7 @@ class SequenceDataModule(L.LightningDataModule):
 
     def training_batch(self) -> dict[str, torch.Tensor]:
         """Every training sequence in one batch, whatever the sampler or process (for references)."""
-        ds = SequenceDataset(self.train_data, self.codec)
-        return next(iter(DataLoader(ds, batch_size=len(ds), shuffle=False)))
+        return SequenceDataset(self.train_data, self.codec).as_batch()
 
     # ----------------------------------------------------------------- loaders
     def _load_like_train(self, path: str | Path) -> SequenceData:

@@ -26,3 +26,26 @@ class AtomicCheckpointIO(TorchCheckpointIO):
             raise TypeError(f"{type(self).__name__} does not take storage_options, got {storage_options!r}")
         with atomic_open(path, "wb") as f:
             torch.save(checkpoint, f)
+
+
+def load_weights(model: torch.nn.Module, path: str | os.PathLike) -> dict[str, Any]:
+    """Load a checkpoint's weights into ``model`` and return the checkpoint.
+
+    The model's own ``on_load_checkpoint`` runs first, so a checkpoint of a model with other sizes
+    is refused with what differs named (:class:`pvmdnn.lightning_module.PVMDNNModule`).
+
+    Raises:
+        FileNotFoundError: ``path`` is not a file.
+        ValueError: The checkpoint does not fit the model.
+    """
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path}: no such checkpoint file")
+    checkpoint = torch.load(path, map_location="cpu", weights_only=False)
+    hook = getattr(model, "on_load_checkpoint", None)
+    if hook is not None:
+        hook(checkpoint)
+    try:
+        model.load_state_dict(checkpoint["state_dict"])
+    except RuntimeError as e:
+        raise ValueError(f"{path} does not fit the model: {e}") from e
+    return checkpoint

@@ -53,6 +53,13 @@ def recognition_target(
     return RecognitionTarget(ref, gesture_of, names)
 
 
+def outside_inference_mode(batch: dict[str, Tensor], device: torch.device | str | None = None) -> dict[str, Tensor]:
+    """Copies of a batch's tensors (on ``device``) that autograd can use even if the batch was made
+    under ``torch.inference_mode`` (as Lightning's validation and test loops do)."""
+    with torch.inference_mode(False):
+        return {k: v.clone().to(device) if device is not None else v.clone() for k, v in batch.items()}
+
+
 def vision_mse(predicted: Tensor, target: Tensor) -> float:
     """Mean squared error per pixel."""
     return float((predicted - target).pow(2).mean())

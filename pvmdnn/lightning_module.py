@@ -15,7 +15,13 @@ from torch import Tensor
 from pvmdnn.codec import SoftmaxCodec
 from pvmdnn.config import ProprioceptivePathwayConfig, VisualPathwayConfig
 from pvmdnn.ers import ERSConfig
-from pvmdnn.evaluation import CONDITIONS, RecognitionTarget, experiment2_scores, recognition_target
+from pvmdnn.evaluation import (
+    CONDITIONS,
+    RecognitionTarget,
+    experiment2_scores,
+    outside_inference_mode,
+    recognition_target,
+)
 from pvmdnn.network import PVMDNN, Rollout, prediction_errors
 
 SIZE_KEYS = ("image_size", "num_joints", "softmax_units", "num_sequences", "visual", "proprio")
@@ -150,6 +156,10 @@ class PVMDNNModule(L.LightningModule):
         e_v, e_p = prediction_errors(rollout, batch["vision"][:, 1:], batch["motor"][:, 1:])
         return rollout, e_v.mean(), e_p.mean()
 
+    def weighted_loss(self, e_v: Tensor, e_p: Tensor) -> Tensor:
+        """E = w_V E_V + w_P E_P."""
+        return self.vision_weight * e_v + self.motor_weight * e_p
+
     def _check_finite(self, stage: str, **terms: Tensor) -> None:
         for name, value in terms.items():
             if not torch.isfinite(value).all():
@@ -163,7 +173,7 @@ class PVMDNNModule(L.LightningModule):
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
         rollout, e_v, e_p = self.losses(batch)
         self._check_finite("train", E_V=e_v, E_P=e_p)
-        loss = self.vision_weight * e_v + self.motor_weight * e_p
+        loss = self.weighted_loss(e_v, e_p)
         bs = batch["vision"].shape[0]
         self.log("train/loss", loss, prog_bar=True, batch_size=bs)
         self.log("train/E_V", e_v, batch_size=bs)
@@ -176,9 +186,7 @@ class PVMDNNModule(L.LightningModule):
         _, e_v, e_p = self.losses(batch)
         self._check_finite("val", E_V=e_v, E_P=e_p)
         bs = batch["vision"].shape[0]
-        self.log(
-            "val/loss", self.vision_weight * e_v + self.motor_weight * e_p, prog_bar=True, batch_size=bs, sync_dist=True
-        )
+        self.log("val/loss", self.weighted_loss(e_v, e_p), prog_bar=True, batch_size=bs, sync_dist=True)
         self.log("val/E_V", e_v, batch_size=bs, sync_dist=True)
         self.log("val/E_P", e_p, batch_size=bs, sync_dist=True)
 
@@ -187,8 +195,8 @@ class PVMDNNModule(L.LightningModule):
         dm = getattr(self.trainer, "datamodule", None)
         if dm is None or not hasattr(dm, "training_batch"):
             return  # no training sequences to recognise: recognition scores are NaN
+        train = outside_inference_mode(dm.training_batch(), self.device)
         with torch.inference_mode(False):
-            train = {k: v.clone().to(self.device) for k, v in dm.training_batch().items()}
             self._recognition = recognition_target(self.network, train, dm.sequence_info["gesture"])
 
     def test_step(self, batch: dict[str, Tensor], batch_idx: int) -> None:
@@ -197,8 +205,8 @@ class PVMDNNModule(L.LightningModule):
         Logs ``test/<condition>/{vision_mse, joint_rmse_deg, recognition_acc, gesture_type_acc}``.
         Runs with gradients even under Lightning's inference mode (inputs are cloned out of it).
         """
+        batch = outside_inference_mode(batch)
         with torch.inference_mode(False):
-            batch = {k: v.clone() for k, v in batch.items()}
             scores, _ = experiment2_scores(
                 self.network,
                 self.codec,

@@ -23,6 +23,7 @@ import torch  # noqa: E402
 
 from datamodules.sequence_datamodule import SequenceDataset  # noqa: E402
 from datamodules.sequences import load_sequences  # noqa: E402
+from pvmdnn.checkpointing import load_weights  # noqa: E402
 from pvmdnn.cli import PVMDNNCLI  # noqa: E402
 from pvmdnn.ers import ERSConfig  # noqa: E402
 from pvmdnn.evaluation import CONDITIONS, experiment2_scores, generation_scores, recognition_target  # noqa: E402
@@ -43,22 +44,15 @@ def parse(argv: list[str] | None) -> tuple[argparse.Namespace, list[str]]:
     return p.parse_known_args(argv)
 
 
-def load_checkpoint(model: torch.nn.Module, path: str) -> None:
-    if not Path(path).is_file():
-        raise SystemExit(f"--ckpt_path {path}: no such checkpoint file")
-    state = torch.load(path, map_location="cpu", weights_only=False)["state_dict"]
-    try:
-        model.load_state_dict(state)
-    except RuntimeError as e:
-        raise SystemExit(f"--ckpt_path {path} does not fit the model of this config: {e}") from e
-
-
 def main(argv: list[str] | None = None) -> dict:
     opts, rest = parse(argv)
     cli = PVMDNNCLI(args=rest + ["--test_after_fit", "false"])
     if cli.config.get("ckpt_path") is None:
         raise SystemExit("scripts/ers.py needs --ckpt_path (a checkpoint written by scripts/fit.py)")
-    load_checkpoint(cli.model, cli.config["ckpt_path"])
+    try:
+        load_weights(cli.model, cli.config["ckpt_path"])
+    except (FileNotFoundError, ValueError) as e:
+        raise SystemExit(f"--ckpt_path: {e}") from e
     model, dm = cli.model.eval(), cli.datamodule
     net, codec = model.network, model.codec
     if opts.npz:

@@ -26,6 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import torch  # noqa: E402
 
 from callbacks.initial_state_pca import initial_state_pca, pca_figure  # noqa: E402
+from pvmdnn.checkpointing import load_weights  # noqa: E402
 from pvmdnn.cli import PVMDNNCLI  # noqa: E402
 from pvmdnn.ers import ERSConfig  # noqa: E402
 from pvmdnn.evaluation import CONDITIONS, experiment2_scores, generation_scores, recognition_target  # noqa: E402
@@ -132,8 +133,7 @@ def main(argv: list[str] | None = None) -> dict:
     cli = PVMDNNCLI(
         args=["--config", str(run / "config.yaml"), "--test_after_fit", "false", "--trainer.logger", "false"]
     )
-    state = torch.load(ckpt, map_location="cpu", weights_only=False)
-    cli.model.load_state_dict(state["state_dict"])
+    state = load_weights(cli.model, ckpt)
     model, dm = cli.model.eval(), cli.datamodule
     net, codec = model.network, model.codec
     info = dm.sequence_info
