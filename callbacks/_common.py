@@ -18,9 +18,18 @@ def figure_writers(trainer: L.Trainer) -> list:
     return [lg.experiment for lg in trainer.loggers if hasattr(getattr(lg, "experiment", None), "add_figure")]
 
 
-def first_batch(loader, device: torch.device) -> dict[str, torch.Tensor]:
-    """The first batch of a loader, on ``device`` and outside inference mode."""
-    return outside_inference_mode(next(iter(loader)), device)
+def whole_set(loader, device: torch.device) -> dict[str, torch.Tensor]:
+    """All batches of a loader as one batch (the sets here are small), on ``device``, outside inference mode.
+
+    Scores are then over every sequence whatever ``data.batch_size`` is, not over the first batch only.
+    """
+    batches = list(loader)
+    if not batches:
+        raise ValueError("the dataloader is empty: no sequences to evaluate")
+    if len(batches) == 1:
+        return outside_inference_mode(batches[0], device)
+    whole = {k: torch.cat([b[k] for b in batches]) for k in batches[0]}
+    return outside_inference_mode(whole, device)
 
 
 def check_period(name: str, every_n_epochs: int) -> int:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import lightning as L
 import torch
 
-from callbacks._common import check_period, due, first_batch
+from callbacks._common import check_period, due, whole_set
 from pvmdnn.ers import ERSConfig
 from pvmdnn.evaluation import CONDITIONS, experiment2_scores, outside_inference_mode, recognition_target
 
@@ -47,7 +47,7 @@ class ERSEvaluation(L.Callback):
         if not due(trainer, self.every_n_epochs):
             return
         dm = trainer.datamodule
-        test = first_batch(dm.test_dataloader(), pl_module.device)
+        test = whole_set(dm.test_dataloader(), pl_module.device)
         test = {k: v[: self.num_sequences] for k, v in test.items()}
         train = outside_inference_mode(dm.training_batch(), pl_module.device)
         with torch.inference_mode(False):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import lightning as L
 
-from callbacks._common import check_period, due, figure_writers, first_batch
+from callbacks._common import check_period, due, figure_writers, whole_set
 from pvmdnn.evaluation import generation_scores
 from pvmdnn.plotting import frame_grid, joint_figure
 
@@ -28,7 +28,7 @@ class GenerationCheck(L.Callback):
     def on_validation_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         if not due(trainer, self.every_n_epochs):
             return
-        batch = first_batch(trainer.datamodule.val_dataloader(), pl_module.device)
+        batch = whole_set(trainer.datamodule.val_dataloader(), pl_module.device)
         scores, rollout = generation_scores(pl_module.network, pl_module.codec, batch)
         for name, value in scores.items():
             pl_module.log(f"val/gen/{name}", value, batch_size=batch["vision"].shape[0], sync_dist=True)

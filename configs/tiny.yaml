@@ -16,6 +16,7 @@ trainer:
   plugins:
     - class_path: pvmdnn.checkpointing.AtomicCheckpointIO   # a kill while saving never breaks last.ckpt
   callbacks:
+    - class_path: lightning.pytorch.callbacks.LearningRateMonitor   # lr-Adam in TensorBoard
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:                 # last.ckpt every epoch (resume with --ckpt_path last) and the best
         monitor: train/loss      # the paper validates on its training primitives: train/loss is that loss
@@ -47,6 +48,9 @@ model:
       class_path: torch.optim.Adam
       init_args:
         lr: 0.01
+    lr_scheduler:                # lr from 0.01 down to 0.001 over 40 epochs, then back up (cosine)
+      class_path: torch.optim.lr_scheduler.CosineAnnealingLR
+      init_args: {T_max: 40, eta_min: 0.001}
     image_log_every_n_epochs: 10
     ers: {window: 4, iterations: 3, lr: 0.1}
     test_steps: 30

@@ -9,7 +9,7 @@ from typing import Any
 
 import lightning as L
 import torch
-from lightning.pytorch.cli import OptimizerCallable
+from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 from torch import Tensor
 
 from pvmdnn.codec import SoftmaxCodec
@@ -67,6 +67,8 @@ class PVMDNNModule(L.LightningModule):
         impl: ``"fast"`` or ``"reference"`` implementation of the equations.
         optimizer: Optimizer factory over the parameters (YAML ``class_path``/``init_args``);
             the paper: Adam, lr 0.001.
+        lr_scheduler: Optional learning-rate schedule over the optimizer (YAML ``class_path``/``init_args``,
+            e.g. ``torch.optim.lr_scheduler.CosineAnnealingLR``), stepped once per epoch. The paper uses none.
         image_log_every_n_epochs: Period of the target-vs-predicted image grid and joint figure.
         ers: ERS settings of ``trainer.test`` (default: the paper's W=30, 50 iterations, lr 0.1).
         test_conditions: Experiment 2 conditions that ``trainer.test`` scores (default all four:
@@ -89,6 +91,7 @@ class PVMDNNModule(L.LightningModule):
         proprio: ProprioceptivePathwayConfig | None = None,
         impl: str = "fast",
         optimizer: OptimizerCallable = torch.optim.Adam,
+        lr_scheduler: LRSchedulerCallable | None = None,
         image_log_every_n_epochs: int = 50,
         ers: ERSConfig | None = None,
         test_conditions: list[str] | None = None,
@@ -99,7 +102,7 @@ class PVMDNNModule(L.LightningModule):
         super().__init__()
         if image_log_every_n_epochs < 1:
             raise ValueError(f"model.image_log_every_n_epochs must be >= 1, got {image_log_every_n_epochs}")
-        self.save_hyperparameters(ignore=["optimizer"])
+        self.save_hyperparameters(ignore=["optimizer", "lr_scheduler"])
         self.network = PVMDNN(image_size, num_joints, softmax_units, num_sequences, visual, proprio, impl)
         codec = dict(codec or {})
         codec.setdefault("units", softmax_units)
@@ -107,6 +110,7 @@ class PVMDNNModule(L.LightningModule):
         if self.codec.units != softmax_units:
             raise ValueError(f"model.codec has {self.codec.units} units but softmax_units={softmax_units}")
         self.optimizer_factory = optimizer
+        self.lr_scheduler_factory = lr_scheduler
         self.image_log_every_n_epochs = image_log_every_n_epochs
         self.ers_config = ers or ERSConfig()
         self.test_conditions = list(test_conditions or CONDITIONS)
@@ -255,8 +259,12 @@ class PVMDNNModule(L.LightningModule):
         if diffs:
             raise ValueError("the checkpoint was made by a model of other sizes:\n  " + "\n  ".join(diffs))
 
-    def configure_optimizers(self) -> torch.optim.Optimizer:
-        return self.optimizer_factory(self.parameters())
+    def configure_optimizers(self) -> torch.optim.Optimizer | dict[str, Any]:
+        optimizer = self.optimizer_factory(self.parameters())
+        if self.lr_scheduler_factory is None:
+            return optimizer
+        scheduler = self.lr_scheduler_factory(optimizer)
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "epoch"}}
 
     # ------------------------------------------------------------------ pictures
     def _log_pictures(self, stage: str, batch: dict[str, Tensor], rollout: Rollout, n: int = 4) -> None:

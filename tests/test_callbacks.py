@@ -59,3 +59,24 @@ def test_ers_evaluation_checks_its_ers_settings():
         ERSEvaluation(window=0)
     with pytest.raises(ValueError, match="num_sequences"):
         ERSEvaluation(num_sequences=0)
+
+
+def test_callbacks_score_every_sequence_whatever_the_batch_size(tmp_path):
+    """With data.batch_size smaller than the set, the callbacks still see all sequences, in order."""
+    import torch
+
+    from callbacks._common import whole_set
+    from datamodules import SequenceDataModule
+    from datamodules.sequences import save_sequences
+    from tests.conftest import smooth_sequences
+
+    vision, motor, joints = smooth_sequences(5, 6, (12, 16))
+    path = save_sequences(tmp_path / "d.npz", vision=vision, motor=motor, joints=joints)
+    dm = SequenceDataModule(train_path=str(path), batch_size=2)
+    dm.setup("fit")
+    assert len(list(dm.val_dataloader())) == 3
+    batch = whole_set(dm.val_dataloader(), torch.device("cpu"))
+    assert batch["vision"].shape == (5, 6, 12, 16)
+    assert batch["idxd"].tolist() == [0, 1, 2, 3, 4]
+    torch.testing.assert_close(batch["joints"], torch.from_numpy(joints))
+    assert not batch["vision"].is_inference()

@@ -49,6 +49,9 @@ def test_loss_falls_and_tags_are_in_the_event_file(tiny_run):
     assert sum(loss[-5:]) / 5 < 0.6 * sum(loss[:3]) / 3, loss
     e_v, e_p = acc.Scalars("train/E_V")[-1].value, acc.Scalars("train/E_P")[-1].value
     assert abs(e_v + e_p - loss[-1]) < 1e-3 * max(1.0, loss[-1])
+    # the YAML's cosine lr schedule is used: 0.01 at the start, near its floor 0.001 after 40 epochs
+    lr = [e.value for e in acc.Scalars("lr-Adam")]
+    assert lr[0] == pytest.approx(0.01) and lr[-1] < 0.0015 and all(a >= b for a, b in zip(lr, lr[1:])), lr
 
 
 def test_checkpoints_reload_to_identical_outputs(tiny_run):
