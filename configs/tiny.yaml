@@ -51,6 +51,8 @@ model:
     lr_scheduler:                # lr from 0.01 down to 0.001 over 40 epochs, then back up (cosine)
       class_path: torch.optim.lr_scheduler.CosineAnnealingLR
       init_args: {T_max: 40, eta_min: 0.001}
+    teacher_forcing: 0.5         # inputs half target, half prediction at first, pure closed loop from epoch 20
+    teacher_forcing_epochs: 20
     image_log_every_n_epochs: 10
     ers: {window: 4, iterations: 3, lr: 0.1}
     test_steps: 30

@@ -537,7 +537,8 @@ def _adjoint_weight(plan: Plan, adj: dict, W: dict[str, Tensor]) -> Tensor:
 class _Rollout(torch.autograd.Function):
     @staticmethod
     def forward(ctx, meta, *tensors):  # noqa: C901 - one loop, kept flat for speed
-        plan, steps, vision_ext, motor_ext, rec, cl = meta
+        plan, steps, vision_ext, motor_ext, rec, cl, beta = meta
+        tf_v, tf_m = beta > 0 and not vision_ext, beta > 0 and not motor_ext  # teacher forcing
         nw = len(WEIGHT_NAMES)
         W = dict(zip(WEIGHT_NAMES, tensors[:nw]))
         uf0, um0, us0, up0, wf0, wm0, ws0, wp0, x_ext, p_ext = tensors[nw:]
@@ -585,13 +586,16 @@ class _Rollout(torch.autograd.Function):
         W_moT, b_mo = W["W_mo"].t(), W["b_mo"]
         W_pT = W_p.t()
         b_lat = W["b_s"].repeat_interleave(plan.sz_s[0] * plan.sz_s[1])
-        conv_in = _conv_fn(W_in, plan.pad_in)
+        conv_in = _conv_fn(W_in * (1.0 - beta) if tf_v else W_in, plan.pad_in)
         conv_out = _conv_fn(W_out, plan.pad_out, b_out)
         conv_s = _conv_fn(W_s, plan.pad_s)
         native = not cl and ref.device.type == "cpu"  # small batches on CPU: the native kernel
         smT = _convT_fn(W_sm, plan.s[2], plan.op_sm, native=native)
         s2 = plan.s[2]
-        xin_all = conv_in(x_ext[:T].flatten(0, 1)).unflatten(0, (T, B)).unbind(0) if vision_ext else None
+        xin_all = None  # the external frames' part of every step's V_F drive, one batched conv
+        if vision_ext or tf_v:
+            conv_ext = conv_in if vision_ext else _conv_fn(W_in * beta, plan.pad_in)
+            xin_all = conv_ext(x_ext[:T].flatten(0, 1)).unflatten(0, (T, B)).unbind(0)
         WFt, WMt, WSt, WPt, Xt, MLt = (x.unbind(0) for x in (WF, WM, WS, WP, X, ML))
         UFt, UMt, USt, UPt = (x.unbind(0) if r else [x[0]] * T for x, r in zip((UF, UM, US, UP), rec))
         wp_state = [x[:, :n_p] for x in WPt]
@@ -604,7 +608,10 @@ class _Rollout(torch.autograd.Function):
             fill_m((wf, wm))
             # V_F
             cf = F.conv2d(ZF, W_f, b_f)
-            cf += xin_all[t] if vision_ext else conv_in(Xt[t])
+            if not vision_ext:
+                cf += conv_in(Xt[t])  # the fed-back prediction (scaled by 1 - β)
+            if xin_all is not None:
+                cf += xin_all[t]
             uf = torch.add(cf, uf, alpha=al_f, out=UFt[t])
             if mask is not None:
                 uf.mul_(mask)
@@ -630,7 +637,9 @@ class _Rollout(torch.autograd.Function):
             logits = torch.addmm(b_mo, wp_new[:, :n_f], W_moT).view(B, plan.joints, plan.softmax)
             ml = torch.log_softmax(logits, -1, out=MLt[t])
             if not motor_ext:
-                torch.exp(ml, out=wp_in[t + 1])
+                p_next = torch.exp(ml, out=wp_in[t + 1])
+                if tf_m and t + 1 < T:
+                    p_next.mul_(1.0 - beta).add_(p_ext[t + 1].view_as(p_next), alpha=beta)
         ctx.meta = meta
         ctx.set_materialize_grads(False)
         ctx.save_for_backward(*tensors[:nw], x_ext, p_ext, WF, WM, WS, WP, X, ML)
@@ -640,7 +649,8 @@ class _Rollout(torch.autograd.Function):
     def backward(ctx, gX, gML, gWF, gWM, gWS, gWP, gUF, gUM, gUS, gUP):  # noqa: C901
         # The loop carries q = 2 dL/d(drive) of each layer (tanh(ũ/2)' = (1 - w²)/2), so that a
         # layer's update is one tanh_backward and one add; the adjoint kernels carry the 1/2.
-        plan, steps, vision_ext, motor_ext, rec, cl = ctx.meta
+        plan, steps, vision_ext, motor_ext, rec, cl, beta = ctx.meta
+        tf_v, tf_m = beta > 0 and not vision_ext, beta > 0 and not motor_ext
         nw = len(WEIGHT_NAMES)
         saved = ctx.saved_tensors
         W = dict(zip(WEIGHT_NAMES, saved[:nw]))
@@ -682,7 +692,7 @@ class _Rollout(torch.autograd.Function):
         fill_yf = _filler(YF, chans, plan.adj_f["regions"], (plan.bf, plan.sz_m))
         fill_ym = _filler(YM, chans, plan.adj_m["regions"], (plan.bf, plan.sz_m))
         # per-step q kept for the weight gradients / input gradients, else two rolling slots
-        keep_f = wgrad or (vision_ext and need_x)
+        keep_f = wgrad or ((vision_ext or tf_v) and need_x)
         keep_p = wgrad or (motor_ext and need_p)
         GF = _cl(WF, T if keep_f else 2, B, cfb, *plan.bf, cl=cl)
         GM = _cl(WF, T if wgrad else 2, B, c_m, *plan.sz_m, cl=cl)
@@ -706,6 +716,7 @@ class _Rollout(torch.autograd.Function):
         qf = qm = qs = qp = None  # q of step t+1
         g_x_next = g_p_next = None
         g_x0 = g_p0 = None
+        gp_ext = torch.zeros_like(p_ext) if need_p else None
         for t in range(T - 1, -1, -1):
             # upstream gradients of state^t (slot t+1)
             if gWF is not None:
@@ -772,34 +783,40 @@ class _Rollout(torch.autograd.Function):
             if not vision_ext and (t > 0 or need_x):
                 gxt = adj_in(qf)
                 if t > 0:
-                    g_x_next = gxt
+                    g_x_next = gxt.mul_(1.0 - beta) if tf_v else gxt
                 else:
                     g_x0 = gxt
             if not motor_ext:
                 if t > 0:
-                    g_p_next = g_p_t
+                    g_p_next = g_p_t * (1.0 - beta) if tf_m else g_p_t
+                    if tf_m and need_p:
+                        gp_ext[t] = g_p_t * beta
                 else:
                     g_p0 = g_p_t
         # initial states: ũ^{-1} enters step 0 with weight α
         grads_state = [qf * (0.5 * al_f), qm * (0.5 * al_m), qs * (0.5 * al_s), qp * (0.5 * al_p), gwf, gwm, gws, gwp]
         grads_state = [g if n else None for g, n in zip(grads_state, n_state)]
         # inputs
-        gx_ext = gp_ext = None
+        gx_ext = None
         if need_x:
             gx_ext = torch.zeros_like(x_ext)
             if vision_ext:
                 gx_ext[:T] = adj_in(GF.flatten(0, 1)).unflatten(0, (T, B))
             else:
+                if tf_v and T > 1:  # x_ext^t enters step t with weight β
+                    gx_ext[1:T] = adj_in(GF[1:T].flatten(0, 1)).unflatten(0, (T - 1, B)).mul_(beta)
                 gx_ext[0] = g_x0
         if need_p:
-            gp_ext = torch.zeros_like(p_ext)
             if motor_ext:
                 gp_ext[:T] = (GP.flatten(0, 1) @ W_p_h[:, n_p:]).unflatten(0, (T, B))
             else:
                 gp_ext[0] = g_p0
         gw = dict.fromkeys(WEIGHT_NAMES)
         if wgrad:
-            gw = _weight_grads(plan, W, need, T, vision_ext, x_ext, WF, WM, WS, WP, X, GF, GM, GS, GP, GX, GL)
+            x_in = x_ext[:T] if vision_ext else X[:T]  # what entered the V_F drive at each step
+            if tf_v:
+                x_in = torch.add(X[:T] * (1.0 - beta), x_ext[:T], alpha=beta)
+            gw = _weight_grads(plan, W, need, T, x_in, WF, WM, WS, WP, X, GF, GM, GS, GP, GX, GL)
         return (None, *[gw[n] for n in WEIGHT_NAMES], *grads_state, gx_ext, gp_ext)
 
 
@@ -844,9 +861,7 @@ def _src_wgrad(gout: Tensor, src: Tensor, omin: tuple[int, int], taps: tuple[int
     return g
 
 
-def _weight_grads(
-    plan, W, need, T, vision_ext, x_ext, WF, WM, WS, WP, X, GF, GM, GS, GP, GX, GL
-) -> dict[str, Tensor | None]:
+def _weight_grads(plan, W, need, T, x_in, WF, WM, WS, WP, X, GF, GM, GS, GP, GX, GL) -> dict[str, Tensor | None]:
     """Gradients of the derived weights: each one batched op over all T·B steps."""
     gw = dict.fromkeys(WEIGHT_NAMES)
     n_f, n_m, n_ps = plan.units
@@ -867,7 +882,7 @@ def _weight_grads(
     if need["b_m"]:
         gw["b_m"] = gm2.sum((0, 2, 3))
     if need["W_in"]:
-        xs = (x_ext[:T] if vision_ext else X[:T]).flatten(0, 1)
+        xs = x_in.flatten(0, 1)
         gw["W_in"] = _src_wgrad(gf2, xs, plan.g_in.sources[0].omin, plan.g_in.taps)
     gx2 = GX.flatten(0, 1)
     if need["W_out"]:
@@ -914,6 +929,7 @@ def fast_rollout(
     vision: Tensor,
     motor: Tensor,
     record: tuple[str, ...],
+    teacher_forcing: float = 0.0,
 ) -> Rollout:
     """Drop-in for the reference loop of :meth:`PVMDNN.rollout` (same arguments, same result)."""
     plan = _plan(net)
@@ -928,15 +944,16 @@ def fast_rollout(
     us0, ws0 = u["VS"] * G, v["VS"] * (1.0 / A)
     up0 = torch.cat([u[k] for k in PROPRIO_LAYERS], 1) * G
     wp0 = torch.cat([v[k] for k in PROPRIO_LAYERS], 1) * (1.0 / A)
-    tv = T if vision_ext else 1
-    tm = T if motor_ext else 1
+    beta = float(teacher_forcing)
+    tv = T if vision_ext or beta > 0 else 1
+    tm = T if motor_ext or beta > 0 else 1
     x_ext = _blocked(vision[:, :tv].transpose(0, 1).reshape(tv * B, 1, *plan.image), fx, plan.bx)
     cl = B >= CHANNELS_LAST_MIN_BATCH
     x_ext = x_ext.contiguous(memory_format=torch.channels_last if cl else torch.contiguous_format)
     x_ext = x_ext.unflatten(0, (tv, B))
     p_ext = motor[:, :tm].transpose(0, 1).reshape(tm, B, plan.n_in)
     rec = tuple(any(k in record for k in group) for group in (("VF",), ("VM",), ("VS",), PROPRIO_LAYERS))
-    meta = (plan, T, bool(vision_ext), bool(motor_ext), rec, cl)
+    meta = (plan, T, bool(vision_ext), bool(motor_ext), rec, cl, beta)
     vis_out, ML, WF, WM, WS, WP, UF, UM, US, UP = _Rollout.apply(
         meta, *[Wd[n] for n in WEIGHT_NAMES], uf0, um0, us0, up0, wf0, wm0, ws0, wp0, x_ext, p_ext
     )

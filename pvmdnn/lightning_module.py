@@ -75,6 +75,12 @@ class PVMDNNModule(L.LightningModule):
             ``ers_vision``, ``ers_motor``, ``entrain_vision``, ``entrain_motor``).
         test_steps: ERS time steps per test sequence (default: the whole sequence).
         vision_weight: w_V of the training loss (the paper: 1).
+        teacher_forcing: β at the first epoch: during training a fed-back input at t > 0 is
+            (1 - β)·prediction + β·target (the MTRNN papers' mix of closed- and open-loop input).
+            The paper trains in pure closed loop, β = 0 (the default). Validation, generation,
+            ERS and the test always run in pure closed loop.
+        teacher_forcing_epochs: Epochs over which β falls linearly to 0 (then pure closed loop);
+            ``None`` keeps β constant.
         motor_weight: w_P of the training loss (the paper: 1). E_V sums 3072 pixels per step and E_P
             20 softmax units, so with w_P = 1 the vision error dominates every shared weight,
             including the P pathway's through the P_S → V_S lateral kernel.
@@ -98,6 +104,8 @@ class PVMDNNModule(L.LightningModule):
         test_steps: int | None = None,
         vision_weight: float = 1.0,
         motor_weight: float = 1.0,
+        teacher_forcing: float = 0.0,
+        teacher_forcing_epochs: int | None = None,
     ) -> None:
         super().__init__()
         if image_log_every_n_epochs < 1:
@@ -124,19 +132,35 @@ class PVMDNNModule(L.LightningModule):
             if not (w >= 0 and w < float("inf")):
                 raise ValueError(f"model.{key} must be a finite number >= 0, got {w}")
         self.vision_weight, self.motor_weight = float(vision_weight), float(motor_weight)
+        if not 0.0 <= teacher_forcing <= 1.0:
+            raise ValueError(f"model.teacher_forcing must be in [0, 1], got {teacher_forcing}")
+        if teacher_forcing_epochs is not None and teacher_forcing_epochs < 1:
+            raise ValueError(f"model.teacher_forcing_epochs must be >= 1 or null, got {teacher_forcing_epochs}")
+        self.teacher_forcing, self.teacher_forcing_epochs = float(teacher_forcing), teacher_forcing_epochs
         self._recognition: RecognitionTarget | None = None
 
     # ------------------------------------------------------------------ closed-loop pass
-    def closed_loop(self, batch: dict[str, Tensor], record: tuple[str, ...] | str = ()) -> Rollout:
+    def closed_loop(
+        self, batch: dict[str, Tensor], record: tuple[str, ...] | str = (), teacher_forcing: float = 0.0
+    ) -> Rollout:
         """Closed-loop rollout of a batch from its learned initial states (the training pass).
 
         ``batch["vision"]`` (B, L, H, W), ``batch["motor"]`` (B, L, D, S), ``batch["idxd"]`` (B,);
-        returns predictions for frames 1..L-1, (B, L-1, ...).
+        returns predictions for frames 1..L-1, (B, L-1, ...). ``teacher_forcing`` is β of
+        :meth:`PVMDNN.rollout` (0: pure closed loop).
         """
         self._check_batch(batch)
         u0 = self.network.learned_initial_internal(batch["idxd"])
         steps = batch["vision"].shape[1] - 1
-        return self.network.rollout(u0, steps, "closed", batch["vision"], batch["motor"], record)
+        return self.network.rollout(
+            u0, steps, "closed", batch["vision"], batch["motor"], record, teacher_forcing=teacher_forcing
+        )
+
+    def current_teacher_forcing(self) -> float:
+        """β of this training epoch: ``teacher_forcing`` falling linearly to 0 over ``teacher_forcing_epochs``."""
+        if self.teacher_forcing_epochs is None:
+            return self.teacher_forcing
+        return self.teacher_forcing * max(0.0, 1.0 - self.current_epoch / self.teacher_forcing_epochs)
 
     def _check_batch(self, batch: dict[str, Tensor]) -> None:
         v, m, idx = batch["vision"], batch["motor"], batch["idxd"]
@@ -154,9 +178,9 @@ class PVMDNNModule(L.LightningModule):
                 f"{self.network.num_sequences} learned initial states"
             )
 
-    def losses(self, batch: dict[str, Tensor]) -> tuple[Rollout, Tensor, Tensor]:
-        """(rollout, mean E_V, mean E_P) of a batch in closed loop."""
-        rollout = self.closed_loop(batch)
+    def losses(self, batch: dict[str, Tensor], teacher_forcing: float = 0.0) -> tuple[Rollout, Tensor, Tensor]:
+        """(rollout, mean E_V, mean E_P) of a batch in closed loop (with teacher forcing β)."""
+        rollout = self.closed_loop(batch, teacher_forcing=teacher_forcing)
         e_v, e_p = prediction_errors(rollout, batch["vision"][:, 1:], batch["motor"][:, 1:])
         return rollout, e_v.mean(), e_p.mean()
 
@@ -175,10 +199,13 @@ class PVMDNNModule(L.LightningModule):
 
     # ------------------------------------------------------------------ Lightning hooks
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
-        rollout, e_v, e_p = self.losses(batch)
+        beta = self.current_teacher_forcing()
+        rollout, e_v, e_p = self.losses(batch, teacher_forcing=beta)
         self._check_finite("train", E_V=e_v, E_P=e_p)
         loss = self.weighted_loss(e_v, e_p)
         bs = batch["vision"].shape[0]
+        if self.teacher_forcing > 0:
+            self.log("train/teacher_forcing", beta, batch_size=bs)
         self.log("train/loss", loss, prog_bar=True, batch_size=bs)
         self.log("train/E_V", e_v, batch_size=bs)
         self.log("train/E_P", e_p, batch_size=bs)

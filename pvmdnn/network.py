@@ -362,6 +362,7 @@ class PVMDNN(nn.Module):
         vision: Tensor,
         motor: Tensor,
         record: tuple[str, ...] | str = (),
+        teacher_forcing: float = 0.0,
     ) -> Rollout:
         """Roll the network forward ``steps`` steps.
 
@@ -382,24 +383,32 @@ class PVMDNN(nn.Module):
             vision: External frames (B, T_ext, H, W); closed loop uses only ``[:, 0]``.
             motor: External softmax codes (B, T_ext, D, S).
             record: Layers whose u and v to return over time (``"all"`` for every layer).
+            teacher_forcing: β in [0, 1]. A fed-back modality's input at t > 0 becomes
+                (1 - β)·prediction^{t-1} + β·external^t (the MTRNN papers' mix of closed- and
+                open-loop input, a training aid); 0 is pure feedback, the paper's closed loop.
+                With β > 0 the fed-back modalities need ``steps`` external steps too.
 
         Returns:
             A :class:`Rollout`.
         """
         if mode not in MODES:
             raise ValueError(f"unknown rollout mode {mode!r}; expected one of {MODES}")
+        if not 0.0 <= teacher_forcing <= 1.0:
+            raise ValueError(f"teacher_forcing must be in [0, 1], got {teacher_forcing}")
+        beta = float(teacher_forcing)
         vision_ext = mode in ("open", "vision_external")
         motor_ext = mode in ("open", "motor_external")
         for name, x, ext in (("vision", vision, vision_ext), ("motor", motor, motor_ext)):
-            need = steps if ext else 1
+            need = steps if ext or beta > 0 else 1
             if x.shape[1] < need:
-                raise ValueError(f"mode {mode!r} needs {need} external {name} steps, got {x.shape[1]}")
+                extra = f" with teacher_forcing {beta}" if beta > 0 and not ext else ""
+                raise ValueError(f"mode {mode!r}{extra} needs {need} external {name} steps, got {x.shape[1]}")
         record = LAYERS if record == "all" else tuple(record)
         state = initial if isinstance(initial, State) else State.from_internal(initial)
         if self.impl == "fast":
             from pvmdnn.fast import fast_rollout
 
-            return fast_rollout(self, state, steps, vision_ext, motor_ext, vision, motor, record)
+            return fast_rollout(self, state, steps, vision_ext, motor_ext, vision, motor, record, beta)
         v_in, m_in = vision[:, 0], motor[:, 0]
         vis, mot_log = [], []
         acts: dict[str, list[Tensor]] = {k: [] for k in record}
@@ -408,6 +417,10 @@ class PVMDNN(nn.Module):
             if t > 0:
                 v_in = vision[:, t] if vision_ext else vis[-1]
                 m_in = motor[:, t] if motor_ext else mot_log[-1].exp()
+                if beta > 0 and not vision_ext:
+                    v_in = (1.0 - beta) * v_in + beta * vision[:, t]
+                if beta > 0 and not motor_ext:
+                    m_in = (1.0 - beta) * m_in + beta * motor[:, t]
             state, v_out, m_log = self.step(state, v_in, m_in)
             vis.append(v_out)
             mot_log.append(m_log)

@@ -59,7 +59,9 @@ def make_inputs(net: PVMDNN, batch: int, steps: int, seed: int = 1):
     return vision, motor.to(dtype), {k: x.to(dtype) for k, x in init.items()}
 
 
-def run(net: PVMDNN, impl: str, mode: str, steps: int, vision, motor, init, record=LAYERS, state_v=None):
+def run(
+    net: PVMDNN, impl: str, mode: str, steps: int, vision, motor, init, record=LAYERS, state_v=None, teacher=0.0
+):
     """Rollout + a loss touching every output; returns (outputs, gradients)."""
     net.impl = impl
     for p in net.parameters():
@@ -68,7 +70,7 @@ def run(net: PVMDNN, impl: str, mode: str, steps: int, vision, motor, init, reco
     motor = motor.clone().requires_grad_(True)
     u0 = {k: x.clone().requires_grad_(True) for k, x in init.items()}
     initial = u0 if state_v is None else State(u0, state_v(u0))
-    r = net.rollout(initial, steps, mode, vision, motor, record)
+    r = net.rollout(initial, steps, mode, vision, motor, record, teacher_forcing=teacher)
     e_v, e_p = prediction_errors(
         r, torch.tanh(3 * vision.detach()[:, 1 : steps + 1]), torch.softmax(2 * motor.detach()[:, 1 : steps + 1], -1)
     )
@@ -112,6 +114,42 @@ def test_fast_matches_reference_tiny(kind, mode, layout, monkeypatch):
     got = run(net, "fast", mode, 6, vision, motor, init)
     assert_close(ref[0], got[0], 1e-10, 1e-12, f"{kind}/{mode} output")
     assert_close(ref[1], got[1], 1e-10, 1e-12, f"{kind}/{mode} grad")
+
+
+@pytest.mark.parametrize("kind", sorted(CONFIGS))
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("layout", ["nchw", "channels_last"])
+@pytest.mark.parametrize("teacher", [0.3, 1.0])
+def test_fast_matches_reference_with_teacher_forcing(kind, mode, layout, teacher, monkeypatch):
+    """Fed-back inputs mixed with the external ones: outputs and every gradient (inputs too) match."""
+    monkeypatch.setattr(fast, "CHANNELS_LAST_MIN_BATCH", 1 if layout == "channels_last" else 10**9)
+    net = make_net(kind)
+    vision, motor, init = make_inputs(net, batch=2, steps=6)
+    ref = run(net, "reference", mode, 6, vision, motor, init, teacher=teacher)
+    got = run(net, "fast", mode, 6, vision, motor, init, teacher=teacher)
+    assert_close(ref[0], got[0], 1e-10, 1e-12, f"{kind}/{mode}/β={teacher} output")
+    assert_close(ref[1], got[1], 1e-10, 1e-12, f"{kind}/{mode}/β={teacher} grad")
+
+
+@pytest.mark.parametrize("impl", ["reference", "fast"])
+def test_teacher_forcing_spans_closed_to_open_loop(impl):
+    """β = 0 is the closed loop, β = 1 gives the open loop's predictions, in between differs from both."""
+    net = make_net("even")
+    net.impl = impl
+    vision, motor, init = make_inputs(net, batch=2, steps=5)
+    with torch.no_grad():
+        out = {b: net.rollout(init, 5, "closed", vision, motor, teacher_forcing=b) for b in (0.0, 0.5, 1.0)}
+        closed = net.rollout(init, 5, "closed", vision[:, :1], motor[:, :1])
+        opened = net.rollout(init, 5, "open", vision, motor)
+    torch.testing.assert_close(out[0.0].vision, closed.vision, rtol=0, atol=0)
+    torch.testing.assert_close(out[1.0].vision, opened.vision, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(out[1.0].motor, opened.motor, rtol=1e-12, atol=1e-12)
+    for ref in (closed, opened):
+        assert (out[0.5].vision[:, 1:] - ref.vision[:, 1:]).abs().max() > 1e-3
+    with pytest.raises(ValueError, match="teacher_forcing"):
+        net.rollout(init, 5, "closed", vision, motor, teacher_forcing=1.5)
+    with pytest.raises(ValueError, match="needs 5 external vision steps"):
+        net.rollout(init, 5, "closed", vision[:, :1], motor, teacher_forcing=0.5)
 
 
 @pytest.mark.parametrize("record", [(), ("VF",), ("PM", "VS")])

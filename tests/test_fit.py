@@ -52,6 +52,12 @@ def test_loss_falls_and_tags_are_in_the_event_file(tiny_run):
     # the YAML's cosine lr schedule is used: 0.01 at the start, near its floor 0.001 after 40 epochs
     lr = [e.value for e in acc.Scalars("lr-Adam")]
     assert lr[0] == pytest.approx(0.01) and lr[-1] < 0.0015 and all(a >= b for a, b in zip(lr, lr[1:])), lr
+    # teacher forcing β: 0.5 at epoch 0, falling linearly, pure closed loop from epoch 20 on
+    beta = [(e.step, e.value) for e in acc.Scalars("train/teacher_forcing")]
+    per_epoch = len(loss) // 40
+    assert beta[0][1] == pytest.approx(0.5)
+    assert beta[10 * per_epoch][1] == pytest.approx(0.25)
+    assert all(b == 0.0 for _, b in beta[20 * per_epoch :]) and len(beta) == len(loss)
 
 
 def test_checkpoints_reload_to_identical_outputs(tiny_run):

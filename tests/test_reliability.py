@@ -189,6 +189,8 @@ def test_a_checkpoint_of_other_sizes_is_refused_clearly(tmp_path, tiny_data_dir)
         (["--model.init_args.ers.modality", "touch"], "modality"),
         (["--model.init_args.optimizer.init_args.lr", "-1"], "learning rate"),
         (["--data.init_args.softmax_units", "1"], "units"),
+        (["--model.init_args.teacher_forcing", "1.5"], r"teacher_forcing must be in \[0, 1\]"),
+        (["--model.init_args.teacher_forcing_epochs", "0"], "teacher_forcing_epochs"),
     ],
 )
 def test_bad_config_values_fail_before_training(tmp_path, tiny_data_dir, override, match, capsys):
