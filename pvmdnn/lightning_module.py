@@ -22,7 +22,7 @@ from pvmdnn.evaluation import (
     outside_inference_mode,
     recognition_target,
 )
-from pvmdnn.network import PVMDNN, Rollout, prediction_errors
+from pvmdnn.network import PROPRIO_LAYERS, PVMDNN, Rollout, prediction_errors
 
 SIZE_KEYS = ("image_size", "num_joints", "softmax_units", "num_sequences", "visual", "proprio")
 
@@ -81,6 +81,11 @@ class PVMDNNModule(L.LightningModule):
             ERS and the test always run in pure closed loop.
         teacher_forcing_epochs: Epochs over which β falls linearly to 0 (then pure closed loop);
             ``None`` keeps β constant.
+        intention_dropout: Probability that a training sequence starts one pathway, the visual or the
+            proprioceptive one with equal chance, from the neutral state u = 0 instead of its learned
+            initial state; that pathway must then read the sequence's intention from the other one
+            through the V_S / P_S lateral kernels, as in ERS, which starts from neutral states and sees
+            one modality only. A training aid for cross-modal recall; the paper: 0 (the default).
         motor_weight: w_P of the training loss (the paper: 1). E_V sums 3072 pixels per step and E_P
             20 softmax units, so with w_P = 1 the vision error dominates every shared weight,
             including the P pathway's through the P_S → V_S lateral kernel.
@@ -106,6 +111,7 @@ class PVMDNNModule(L.LightningModule):
         motor_weight: float = 1.0,
         teacher_forcing: float = 0.0,
         teacher_forcing_epochs: int | None = None,
+        intention_dropout: float = 0.0,
     ) -> None:
         super().__init__()
         if image_log_every_n_epochs < 1:
@@ -137,24 +143,50 @@ class PVMDNNModule(L.LightningModule):
         if teacher_forcing_epochs is not None and teacher_forcing_epochs < 1:
             raise ValueError(f"model.teacher_forcing_epochs must be >= 1 or null, got {teacher_forcing_epochs}")
         self.teacher_forcing, self.teacher_forcing_epochs = float(teacher_forcing), teacher_forcing_epochs
+        if not 0.0 <= intention_dropout <= 1.0:
+            raise ValueError(f"model.intention_dropout must be in [0, 1], got {intention_dropout}")
+        self.intention_dropout = float(intention_dropout)
         self._recognition: RecognitionTarget | None = None
 
     # ------------------------------------------------------------------ closed-loop pass
     def closed_loop(
-        self, batch: dict[str, Tensor], record: tuple[str, ...] | str = (), teacher_forcing: float = 0.0
+        self,
+        batch: dict[str, Tensor],
+        record: tuple[str, ...] | str = (),
+        teacher_forcing: float = 0.0,
+        intention_dropout: float = 0.0,
     ) -> Rollout:
         """Closed-loop rollout of a batch from its learned initial states (the training pass).
 
         ``batch["vision"]`` (B, L, H, W), ``batch["motor"]`` (B, L, D, S), ``batch["idxd"]`` (B,);
         returns predictions for frames 1..L-1, (B, L-1, ...). ``teacher_forcing`` is β of
-        :meth:`PVMDNN.rollout` (0: pure closed loop).
+        :meth:`PVMDNN.rollout` (0: pure closed loop); ``intention_dropout`` the probability that a
+        sequence starts one pathway from neutral states (see the class).
         """
         self._check_batch(batch)
         u0 = self.network.learned_initial_internal(batch["idxd"])
+        if intention_dropout > 0:
+            u0 = self.drop_intentions(u0, intention_dropout)
         steps = batch["vision"].shape[1] - 1
         return self.network.rollout(
             u0, steps, "closed", batch["vision"], batch["motor"], record, teacher_forcing=teacher_forcing
         )
+
+    @staticmethod
+    def drop_intentions(u0: dict[str, Tensor], p: float) -> dict[str, Tensor]:
+        """u^0 with, per sequence and with probability p, one pathway's layers set to the neutral 0.
+
+        A draw r ~ U(0, 1) per sequence: r < p/2 neutralises the proprioceptive layers, p/2 <= r < p the
+        visual ones (torch's global generator, so seeded runs repeat).
+        """
+        ref = u0["PS"]
+        r = torch.rand(ref.shape[0], device=ref.device)
+        keep = {"P": r >= p / 2, "V": (r < p / 2) | (r >= p)}  # (B,) bool
+        out = {}
+        for k, x in u0.items():
+            m = keep["P" if k in PROPRIO_LAYERS else "V"].to(x.dtype).view(-1, *([1] * (x.dim() - 1)))
+            out[k] = x * m
+        return out
 
     def current_teacher_forcing(self) -> float:
         """β of this training epoch: ``teacher_forcing`` falling linearly to 0 over ``teacher_forcing_epochs``."""
@@ -178,9 +210,11 @@ class PVMDNNModule(L.LightningModule):
                 f"{self.network.num_sequences} learned initial states"
             )
 
-    def losses(self, batch: dict[str, Tensor], teacher_forcing: float = 0.0) -> tuple[Rollout, Tensor, Tensor]:
-        """(rollout, mean E_V, mean E_P) of a batch in closed loop (with teacher forcing β)."""
-        rollout = self.closed_loop(batch, teacher_forcing=teacher_forcing)
+    def losses(
+        self, batch: dict[str, Tensor], teacher_forcing: float = 0.0, intention_dropout: float = 0.0
+    ) -> tuple[Rollout, Tensor, Tensor]:
+        """(rollout, mean E_V, mean E_P) of a batch in closed loop (with the training aids, if given)."""
+        rollout = self.closed_loop(batch, teacher_forcing=teacher_forcing, intention_dropout=intention_dropout)
         e_v, e_p = prediction_errors(rollout, batch["vision"][:, 1:], batch["motor"][:, 1:])
         return rollout, e_v.mean(), e_p.mean()
 
@@ -200,7 +234,7 @@ class PVMDNNModule(L.LightningModule):
     # ------------------------------------------------------------------ Lightning hooks
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
         beta = self.current_teacher_forcing()
-        rollout, e_v, e_p = self.losses(batch, teacher_forcing=beta)
+        rollout, e_v, e_p = self.losses(batch, teacher_forcing=beta, intention_dropout=self.intention_dropout)
         self._check_finite("train", E_V=e_v, E_P=e_p)
         loss = self.weighted_loss(e_v, e_p)
         bs = batch["vision"].shape[0]
