@@ -49,6 +49,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from pvmdnn.memory import keep_freed_memory
 from pvmdnn.network import LAYERS, PROPRIO_LAYERS, Rollout, State
 
 A = 1.7159  # LeCun's tanh amplitude
@@ -932,6 +933,7 @@ def fast_rollout(
     teacher_forcing: float = 0.0,
 ) -> Rollout:
     """Drop-in for the reference loop of :meth:`PVMDNN.rollout` (same arguments, same result)."""
+    keep_freed_memory()  # once per process: the large buffers below are reused, not page-faulted anew
     plan = _plan(net)
     T = int(steps)
     Wd = derived_weights(net, plan)

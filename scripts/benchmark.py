@@ -46,6 +46,7 @@ if str(ROOT) not in sys.path:
 import torch  # noqa: E402
 
 from pvmdnn.config import ProprioceptivePathwayConfig, VisualPathwayConfig  # noqa: E402
+from pvmdnn.memory import keep_freed_memory  # noqa: E402
 from pvmdnn.network import LAYERS, PVMDNN, prediction_errors  # noqa: E402
 
 IMPLS = ("reference", "fast")
@@ -170,22 +171,33 @@ class Generate:
 
 def time_pair(make, repeats: int, warmup: int, device: torch.device) -> dict:
     """Median seconds of make(impl)() for both implementations, interleaved."""
+    """Median wall seconds of make(impl)() for both implementations, interleaved.
+
+    Also the median process CPU seconds (user + system, all threads) of the same runs: on a shared
+    machine a single-threaded run's CPU time does not count the time it waited for a core.
+    """
     runs = {impl: make(impl) for impl in IMPLS}
     times: dict[str, list[float]] = {impl: [] for impl in IMPLS}
+    cpu: dict[str, list[float]] = {impl: [] for impl in IMPLS}
     for i in range(warmup + repeats):
         order = IMPLS if i % 2 == 0 else IMPLS[::-1]
         for impl in order:
             sync(device)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             runs[impl]()
             sync(device)
             if i >= warmup:
                 times[impl].append(time.perf_counter() - t0)
+                cpu[impl].append(time.process_time() - c0)
     ref, fast = (statistics.median(times[impl]) for impl in IMPLS)
+    ref_cpu, fast_cpu = (statistics.median(cpu[impl]) for impl in IMPLS)
     return {
         "reference_s": ref,
         "fast_s": fast,
         "ratio": ref / fast,
+        "reference_cpu_s": ref_cpu,
+        "fast_cpu_s": fast_cpu,
+        "cpu_ratio": ref_cpu / fast_cpu,
         "reference_runs_s": times["reference"],
         "fast_runs_s": times["fast"],
     }
@@ -194,6 +206,7 @@ def time_pair(make, repeats: int, warmup: int, device: torch.device) -> dict:
 # ---------------------------------------------------------------------------- peak RSS
 def rss_child(impl: str, tiny: bool, threads: int) -> None:
     """Entry of the child process: one training epoch, then print the peak RSS in KiB."""
+    keep_freed_memory()
     torch.set_num_threads(threads)
     device = torch.device("cpu")
     net = build_network(tiny, device, impl)
@@ -247,8 +260,18 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--tiny", action="store_true", help="tiny network and sizes (for tests)")
     ap.add_argument("--no-rss", action="store_true", help="skip the peak-RSS child processes")
     ap.add_argument("--out", default="benchmarks/results.json")
+    ap.add_argument(
+        "--allocator",
+        choices=("keep", "default"),
+        default="keep",
+        help="keep: pvmdnn.memory.keep_freed_memory() for both implementations (what training uses); "
+        "default: glibc's own settings (to measure what that buys)",
+    )
     ap.add_argument("--rss-child", choices=IMPLS, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.allocator == "default":
+        os.environ["PVMDNN_KEEP_FREED_MEMORY"] = "0"  # also for the peak-RSS children
+    allocator_tuned = keep_freed_memory()
     if args.rss_child:
         rss_child(args.rss_child, args.tiny, args.threads)
         return {}
@@ -314,6 +337,7 @@ def main(argv: list[str] | None = None) -> dict:
             "machine": platform.machine(),
             "cpu_count": os.cpu_count(),
             "torch_compile": "not used (no compile time)",
+            "allocator": "keep_freed_memory" if allocator_tuned else "default",
         },
         "closed_loop_max_abs_diff": max_diff,
         "results": results,
@@ -326,10 +350,13 @@ def main(argv: list[str] | None = None) -> dict:
         ("ers_step_b8", f"ERS time step, batch 8 (W={window}, {iterations} it)"),
         ("generate", f"closed-loop generation {batch}x{steps}, no grad"),
     ]
-    print(f"\n{'workload':44s} {'reference':>12s} {'fast':>12s} {'ratio':>8s}")
+    print(f"\n{'workload':44s} {'reference':>12s} {'fast':>12s} {'ratio':>8s} {'CPU-time ratio':>15s}")
     for key, label in rows:
         r = results[key]
-        print(f"{label:44s} {r['reference_s'] * 1e3:10.1f}ms {r['fast_s'] * 1e3:10.1f}ms {r['ratio']:7.2f}x")
+        print(
+            f"{label:44s} {r['reference_s'] * 1e3:10.1f}ms {r['fast_s'] * 1e3:10.1f}ms {r['ratio']:7.2f}x "
+            f"{r['cpu_ratio']:14.2f}x"
+        )
     print(f"{'ERS batch 8 / batch 1':44s} {scaling['reference']:11.2f}x {scaling['fast']:11.2f}x")
     if any(v is not None for v in rss.values()):
         print(

@@ -59,9 +59,7 @@ def make_inputs(net: PVMDNN, batch: int, steps: int, seed: int = 1):
     return vision, motor.to(dtype), {k: x.to(dtype) for k, x in init.items()}
 
 
-def run(
-    net: PVMDNN, impl: str, mode: str, steps: int, vision, motor, init, record=LAYERS, state_v=None, teacher=0.0
-):
+def run(net: PVMDNN, impl: str, mode: str, steps: int, vision, motor, init, record=LAYERS, state_v=None, teacher=0.0):
     """Rollout + a loss touching every output; returns (outputs, gradients)."""
     net.impl = impl
     for p in net.parameters():
