@@ -1,5 +1,6 @@
 # The CPU default for `make fit`: Table-1 network on the 16 MuJoCo primitives, shortened
-# training (see docs/results.md for what it reaches). ERS settings are cheaper than the paper.
+# training (see docs/results.md for what it reaches and why each setting differs from the paper's
+# configs/paper.yaml). ERS settings are cheaper than the paper.
 seed_everything: 0
 trainer:
   max_epochs: 1200
@@ -17,6 +18,7 @@ trainer:
   plugins:
     - class_path: pvmdnn.checkpointing.AtomicCheckpointIO   # a kill while saving never breaks last.ckpt
   callbacks:
+    - class_path: lightning.pytorch.callbacks.LearningRateMonitor   # lr-Adam in TensorBoard
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:                 # last.ckpt every epoch (resume with --ckpt_path last) and the best
         monitor: train/loss      # the paper validates on its training primitives: train/loss is that loss
@@ -47,9 +49,14 @@ model:
     optimizer:
       class_path: torch.optim.Adam
       init_args:
-        lr: 0.01
+        lr: 0.005
+    lr_scheduler:                # cosine from 0.005 down to 0.0001 at the last epoch
+      class_path: torch.optim.lr_scheduler.CosineAnnealingLR
+      init_args: {T_max: 1200, eta_min: 0.0001}
     image_log_every_n_epochs: 50
     motor_weight: 50.0           # w_P: E_P has 20 units a step against E_V's 3072 pixels (docs/results.md)
+    teacher_forcing: 0.5         # inputs half target, half prediction at first: breaks E_P's plateau
+    teacher_forcing_epochs: 600  # ...falling to 0: pure closed loop, as in the paper, from epoch 600
     ers: {window: 10, iterations: 10, lr: 0.1}   # cheaper than the paper's W=30 / 50 iterations
     test_steps: null                             # every step of the 4 ERS test sequences
 data:
@@ -58,3 +65,4 @@ data:
     data_dir: data
     length: 80
     seed: 0
+    batch_size: 8                # two Adam steps per epoch (the paper does not say)

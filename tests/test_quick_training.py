@@ -23,6 +23,8 @@ def test_quick_config_losses_fall_and_ers_beats_entrainment(tmp_path):
             str(tmp_path / "data"),
             "--trainer.max_epochs",
             "150",
+            "--model.init_args.teacher_forcing_epochs",  # pure closed loop for the last 50 epochs
+            "100",
             "--model.init_args.ers.window",
             "10",
             "--model.init_args.ers.iterations",
@@ -39,6 +41,9 @@ def test_quick_config_losses_fall_and_ers_beats_entrainment(tmp_path):
     assert sum(loss[-5:]) / 5 < 0.3 * loss[0], loss[::10]
     gen = [e.value for e in acc.Scalars("val/gen/vision_mse")]
     assert gen[-1] < gen[0], gen
+    joints = [e.value for e in acc.Scalars("val/gen/joint_rmse_deg")]
+    assert joints[-1] < joints[0], joints
+    assert acc.Scalars("train/teacher_forcing")[-1].value == 0.0
     m = {k: float(v) for k, v in cli.trainer.callback_metrics.items()}
     # Intention recognition needs error minimisation: ERS on vision recognises, entrainment does not.
     assert m["test/ers_vision/recognition_acc"] > m["test/entrain_vision/recognition_acc"] + 0.1, m
