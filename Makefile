@@ -4,6 +4,9 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 CONFIG ?= configs/quick.yaml
 export MUJOCO_GL ?= egl
+# One torch thread unless you say otherwise (make fit OMP_NUM_THREADS=8): these small convolutions
+# gain little from more, and on a shared 2-core machine 2 threads can run far slower than 1.
+export OMP_NUM_THREADS ?= 1
 
 .PHONY: fit test test-all lint format simulate benchmark tensorboard clean
 
