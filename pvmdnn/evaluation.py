@@ -15,7 +15,7 @@ from torch import Tensor
 
 from pvmdnn.codec import SoftmaxCodec
 from pvmdnn.ers import ErrorRegression, ERSConfig, ERSResult, entrain
-from pvmdnn.network import PVMDNN, Rollout
+from pvmdnn.network import PROPRIO_LAYERS, PVMDNN, VISUAL_LAYERS, Rollout
 from pvmdnn.recognition import Reference, build_reference, gesture_accuracy, nearest_labels, segment_accuracy
 
 #: Experiment 2's four conditions: name -> (kind, modality).
@@ -91,6 +91,36 @@ def generation_scores(
         "mean_frame_mse": vision_mse(mean_frame, target),
     }
     return scores, r
+
+
+def coupling_scores(network: PVMDNN, codec: SoftmaxCodec, batch: dict[str, Tensor]) -> dict[str, float]:
+    """How much each pathway's generation depends on the other's intention (what cross-modal recall needs).
+
+    Closed-loop generation as in :func:`generation_scores`, but one pathway starts from the neutral
+    state u = 0 instead of its learned u^0, so that only the lateral V_S / P_S kernels can tell it
+    which primitive to generate:
+
+    - ``vision_mse_visual_neutral``: the frames when only the proprioceptive pathway has its intention;
+    - ``joint_rmse_deg_proprio_neutral``: the joints when only the visual pathway has its intention.
+
+    Compare them with :func:`generation_scores` (both intentions) and with the mean-frame yardstick.
+    """
+    vision, motor = batch["vision"], batch["motor"]
+    target, steps = vision[:, 1:], vision.shape[1] - 1
+    scores = {}
+    with torch.no_grad():
+        u0 = network.learned_initial_internal(batch["idxd"])
+        for neutral, key in (
+            (VISUAL_LAYERS, "vision_mse_visual_neutral"),
+            (PROPRIO_LAYERS, "joint_rmse_deg_proprio_neutral"),
+        ):
+            u = {k: torch.zeros_like(x) if k in neutral else x for k, x in u0.items()}
+            r = network.imagine(u, vision[:, 0], motor[:, 0], steps)
+            if key.startswith("vision"):
+                scores[key] = vision_mse(r.vision, target)
+            else:
+                scores[key] = joint_rmse_deg(codec, r.motor, batch["joints"][:, 1:])
+    return scores
 
 
 def _condition_scores(

@@ -29,7 +29,13 @@ from callbacks.initial_state_pca import initial_state_pca, pca_figure  # noqa: E
 from pvmdnn.checkpointing import load_weights  # noqa: E402
 from pvmdnn.cli import PVMDNNCLI  # noqa: E402
 from pvmdnn.ers import ERSConfig  # noqa: E402
-from pvmdnn.evaluation import CONDITIONS, experiment2_scores, generation_scores, recognition_target  # noqa: E402
+from pvmdnn.evaluation import (  # noqa: E402
+    CONDITIONS,
+    coupling_scores,
+    experiment2_scores,
+    generation_scores,
+    recognition_target,
+)
 from pvmdnn.plotting import ers_figure, frame_grid, joint_figure, plt, representation_pca_figure  # noqa: E402
 
 
@@ -78,6 +84,14 @@ def write_markdown(path: Path, r: dict, argv: list[str]) -> None:
         "![generated joints](fig2b_joints.png)",
         "",
         "![generated frames](fig2b_frames.png)",
+        "",
+        "The same generation with one pathway started from the neutral state instead of its learned",
+        "intention (it can only learn which primitive it is from the other pathway, through the lateral",
+        "V_S / P_S kernels, as in cross-modal recall):",
+        "",
+        "| visual pathway neutral: vision MSE | proprioceptive pathway neutral: joint RMSE (deg) |",
+        "|---|---|",
+        f"| {r['coupling']['vision_mse_visual_neutral']:.4g} | {r['coupling']['joint_rmse_deg_proprio_neutral']:.3g} |",
         "",
         "PCA of the learned initial states (Fig. 2c); silhouette of the three gesture types in the PC1-PC2 plane:",
         "",
@@ -143,6 +157,7 @@ def main(argv: list[str] | None = None) -> dict:
     train = dm.training_batch()
     gen, rollout = generation_scores(net, codec, train, record=("VS", "PS", "PF"))
     results["experiment1"] = gen
+    results["coupling"] = coupling_scores(net, codec, train)
     sel = list(range(0, len(info["names"]), max(1, len(info["names"]) // 4)))[:4]
     joint_figure(train["joints"][sel, 1:], codec.decode(rollout.motor[sel]), [info["names"][i] for i in sel]).savefig(
         out / "fig2b_joints.png", dpi=110
