@@ -55,6 +55,7 @@ model:
       init_args: {T_max: 1200, eta_min: 0.0001}
     image_log_every_n_epochs: 50
     motor_weight: 50.0           # w_P: E_P has 20 units a step against E_V's 3072 pixels (docs/results.md)
+    intention_dropout: 0.2       # a fifth of the sequences start one pathway neutral: it must read the other
     teacher_forcing: 0.5         # inputs half target, half prediction at first: breaks E_P's plateau
     teacher_forcing_epochs: 600  # ...falling to 0: pure closed loop, as in the paper, from epoch 600
     ers: {window: 10, iterations: 10, lr: 0.1}   # cheaper than the paper's W=30 / 50 iterations
