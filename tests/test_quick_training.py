@@ -27,8 +27,8 @@ def test_quick_config_losses_fall_and_ers_beats_entrainment(tmp_path):
             "100",
             "--model.init_args.ers.window",
             "10",
-            "--model.init_args.ers.iterations",
-            "5",
+            "--model.init_args.ers.iterations",  # quick.yaml's W=10 / 10 iterations, on the first 60 steps
+            "10",
             "--model.init_args.test_steps",
             "60",
             "--trainer.enable_progress_bar",
