@@ -231,6 +231,9 @@ class Plan:
         f = s1  # V_F blocking: V_F -> V_M becomes stride 1
         fx = s0 * s1  # image blocking
         self.f, self.fx = f, fx
+        self.cfb = c_f * f * f  # V_F channels in blocked form
+        self.n_p = sum(self.units)  # proprioceptive context neurons
+        self.alpha_v = tuple(1.0 - 1.0 / t for t in self.tau_v)  # leaks of V_F, V_M, V_S
         self.bf = (-(-self.sz_f[0] // f), -(-self.sz_f[1] // f))  # blocked V_F grid
         self.bx = (-(-self.image[0] // fx), -(-self.image[1] // fx))  # blocked image grid
         self.mask_f = (self.bf[0] * f, self.bf[1] * f) != tuple(self.sz_f)
@@ -522,7 +525,7 @@ def _full(src_sl: tuple[slice, slice], size: tuple[int, int]) -> bool:
 
 def _adjoint_weight(plan: Plan, adj: dict, W: dict[str, Tensor]) -> Tensor:
     """Kernel of a fused adjoint conv: flipped, transposed slices of the forward kernels."""
-    cfb = plan.c[0] * plan.f**2
+    cfb = plan.cfb
     parts = []
     for g, i in adj["contribs"]:
         w = W["W_f"] if g is plan.g_f else W["W_m"]
@@ -549,10 +552,9 @@ class _Rollout(torch.autograd.Function):
         mask = dev.get("mask")
         ref = uf0
         c_f, c_m, c_s = plan.c
-        cfb = c_f * plan.f**2
+        cfb, n_p = plan.cfb, plan.n_p
         n_f, n_m, n_ps = plan.units
-        n_p = n_f + n_m + n_ps
-        al_f, al_m, al_s = (1.0 - 1.0 / t for t in plan.tau_v)
+        al_f, al_m, al_s = plan.alpha_v
         al_p = dev["al_p"]
         # canonical histories (slot 0: the initial state), time-major
         WF = _cl(ref, T + 1, B, cfb, *plan.bf, cl=cl)
@@ -665,10 +667,9 @@ class _Rollout(torch.autograd.Function):
         dev = plan.on(WF)
         mask = dev.get("mask")
         c_f, c_m, c_s = plan.c
-        cfb = c_f * plan.f**2
+        cfb, n_p = plan.cfb, plan.n_p
         n_f, n_m, n_ps = plan.units
-        n_p = n_f + n_m + n_ps
-        al_f, al_m, al_s = (1.0 - 1.0 / t for t in plan.tau_v)
+        al_f, al_m, al_s = plan.alpha_v
         al_p = dev["al_p"]
         s2 = plan.s[2]
         gX = _from_image(gX, plan.fx, X[1:]) if gX is not None else None
@@ -866,7 +867,7 @@ def _weight_grads(plan, W, need, T, x_in, WF, WM, WS, WP, X, GF, GM, GS, GP, GX,
     """Gradients of the derived weights: each one batched op over all T·B steps."""
     gw = dict.fromkeys(WEIGHT_NAMES)
     n_f, n_m, n_ps = plan.units
-    n_p = n_f + n_m + n_ps
+    n_p = plan.n_p
     s2 = plan.s[2]
     gf2, gm2, gs2 = GF.flatten(0, 1), GM.flatten(0, 1), GS.flatten(0, 1)
     wf_in, wm_in = WF[:T].flatten(0, 1), WM[:T].flatten(0, 1)
