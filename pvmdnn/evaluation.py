@@ -106,21 +106,18 @@ def coupling_scores(network: PVMDNN, codec: SoftmaxCodec, batch: dict[str, Tenso
     Compare them with :func:`generation_scores` (both intentions) and with the mean-frame yardstick.
     """
     vision, motor = batch["vision"], batch["motor"]
-    target, steps = vision[:, 1:], vision.shape[1] - 1
-    scores = {}
     with torch.no_grad():
         u0 = network.learned_initial_internal(batch["idxd"])
-        for neutral, key in (
-            (VISUAL_LAYERS, "vision_mse_visual_neutral"),
-            (PROPRIO_LAYERS, "joint_rmse_deg_proprio_neutral"),
-        ):
+
+        def generate(neutral: tuple[str, ...]) -> Rollout:
             u = {k: torch.zeros_like(x) if k in neutral else x for k, x in u0.items()}
-            r = network.imagine(u, vision[:, 0], motor[:, 0], steps)
-            if key.startswith("vision"):
-                scores[key] = vision_mse(r.vision, target)
-            else:
-                scores[key] = joint_rmse_deg(codec, r.motor, batch["joints"][:, 1:])
-    return scores
+            return network.imagine(u, vision[:, 0], motor[:, 0], vision.shape[1] - 1)
+
+        visual_neutral, proprio_neutral = generate(VISUAL_LAYERS), generate(PROPRIO_LAYERS)
+    return {
+        "vision_mse_visual_neutral": vision_mse(visual_neutral.vision, vision[:, 1:]),
+        "joint_rmse_deg_proprio_neutral": joint_rmse_deg(codec, proprio_neutral.motor, batch["joints"][:, 1:]),
+    }
 
 
 def _condition_scores(
