@@ -205,8 +205,7 @@ def time_pair(make, repeats: int, warmup: int, device: torch.device) -> dict:
 
 # ---------------------------------------------------------------------------- peak RSS
 def rss_child(impl: str, tiny: bool, threads: int) -> None:
-    """Entry of the child process: one training epoch, then print the peak RSS in KiB."""
-    keep_freed_memory()
+    """Entry of the child process: one training epoch, then print the peak RSS in KiB (allocator set in main)."""
     torch.set_num_threads(threads)
     device = torch.device("cpu")
     net = build_network(tiny, device, impl)
