@@ -25,7 +25,8 @@ def step():
     r = net.rollout(net.learned_initial_internal(torch.arange(8)), 40, "closed", vision, motor)
     e_v, e_p = prediction_errors(r, vision[:, 1:], motor[:, 1:])
     (e_v + e_p).mean().backward()
-step()
+for _ in range(3):  # warm-up: the heap takes a few calls to reach its steady size
+    step()
 before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
 for _ in range(3):
     step()
