@@ -22,7 +22,7 @@ from pvmdnn.evaluation import (
     outside_inference_mode,
     recognition_target,
 )
-from pvmdnn.network import PROPRIO_LAYERS, PVMDNN, Rollout, prediction_errors
+from pvmdnn.network import PROPRIO_LAYERS, PVMDNN, Rollout, State, prediction_errors
 
 SIZE_KEYS = ("image_size", "num_joints", "softmax_units", "num_sequences", "visual", "proprio")
 
@@ -86,6 +86,12 @@ class PVMDNNModule(L.LightningModule):
             initial state; that pathway must then read the sequence's intention from the other one
             through the V_S / P_S lateral kernels, as in ERS, which starts from neutral states and sees
             one modality only. A training aid for cross-modal recall; the paper: 0 (the default).
+        pathway_reset: Probability that a training sequence has one pathway, the visual or the
+            proprioceptive one with equal chance, reset to the neutral state (u = v = 0) at a step t_r drawn
+            uniformly from 1..L-2 (one t_r per batch). Unlike ``intention_dropout`` (t = 0 only), the pathway
+            must then recover the *ongoing* primitive from the other one mid-sequence, which is what ERS on
+            one modality needs when the observed primitive changes (the test sequences concatenate four).
+            A training aid; the paper: 0 (the default).
         motor_weight: w_P of the training loss (the paper: 1). E_V sums 3072 pixels per step and E_P
             20 softmax units, so with w_P = 1 the vision error dominates every shared weight,
             including the P pathway's through the P_S → V_S lateral kernel.
@@ -112,6 +118,7 @@ class PVMDNNModule(L.LightningModule):
         teacher_forcing: float = 0.0,
         teacher_forcing_epochs: int | None = None,
         intention_dropout: float = 0.0,
+        pathway_reset: float = 0.0,
     ) -> None:
         super().__init__()
         if image_log_every_n_epochs < 1:
@@ -146,6 +153,9 @@ class PVMDNNModule(L.LightningModule):
         if not 0.0 <= intention_dropout <= 1.0:
             raise ValueError(f"model.intention_dropout must be in [0, 1], got {intention_dropout}")
         self.intention_dropout = float(intention_dropout)
+        if not 0.0 <= pathway_reset <= 1.0:
+            raise ValueError(f"model.pathway_reset must be in [0, 1], got {pathway_reset}")
+        self.pathway_reset = float(pathway_reset)
         self._recognition: RecognitionTarget | None = None
 
     # ------------------------------------------------------------------ closed-loop pass
@@ -155,29 +165,74 @@ class PVMDNNModule(L.LightningModule):
         record: tuple[str, ...] | str = (),
         teacher_forcing: float = 0.0,
         intention_dropout: float = 0.0,
+        pathway_reset: float = 0.0,
     ) -> Rollout:
         """Closed-loop rollout of a batch from its learned initial states (the training pass).
 
         ``batch["vision"]`` (B, L, H, W), ``batch["motor"]`` (B, L, D, S), ``batch["idxd"]`` (B,);
         returns predictions for frames 1..L-1, (B, L-1, ...). ``teacher_forcing`` is β of
         :meth:`PVMDNN.rollout` (0: pure closed loop); ``intention_dropout`` the probability that a
-        sequence starts one pathway from neutral states (see the class).
+        sequence starts one pathway from neutral states, ``pathway_reset`` the probability that one
+        pathway is reset to neutral mid-sequence (see the class).
         """
         self._check_batch(batch)
         u0 = self.network.learned_initial_internal(batch["idxd"])
         if intention_dropout > 0:
             u0 = self.drop_intentions(u0, intention_dropout)
-        steps = batch["vision"].shape[1] - 1
-        return self.network.rollout(
-            u0, steps, "closed", batch["vision"], batch["motor"], record, teacher_forcing=teacher_forcing
+        vision, motor = batch["vision"], batch["motor"]
+        steps = vision.shape[1] - 1
+        if pathway_reset > 0 and steps >= 2:
+            t_r = int(torch.randint(1, steps, ()))
+            return self.rollout_with_reset(u0, vision, motor, steps, t_r, pathway_reset, record, teacher_forcing)
+        return self.network.rollout(u0, steps, "closed", vision, motor, record, teacher_forcing=teacher_forcing)
+
+    def rollout_with_reset(
+        self,
+        u0: dict[str, Tensor],
+        vision: Tensor,
+        motor: Tensor,
+        steps: int,
+        t_r: int,
+        p: float,
+        record: tuple[str, ...] | str = (),
+        teacher_forcing: float = 0.0,
+    ) -> Rollout:
+        """A closed-loop rollout of ``steps`` steps in which, after step t_r - 1, pathways are reset.
+
+        Steps 0..t_r-1 run from u^0; then per sequence, with probability p, one pathway's u and v are
+        set to 0 (:meth:`drop_intentions`), and steps t_r..steps-1 continue from there with the input
+        the closed loop would have fed at t_r ((1-β)·prediction + β·target). BPTT runs through both parts.
+        """
+        beta = float(teacher_forcing)
+        net = self.network
+        first = net.rollout(u0, t_r, "closed", vision, motor, record, teacher_forcing=beta)
+        keep_u = self.drop_intentions(first.final.u, p, return_masks=True)
+        u = {k: x * keep_u[k] for k, x in first.final.u.items()}
+        v = {k: x * keep_u[k] for k, x in first.final.v.items()}
+        v_in = first.vision[:, -1]  # (B, H, W): the prediction of frame t_r
+        m_in = first.motor[:, -1]  # (B, D, S)
+        if beta > 0:
+            v_in = (1.0 - beta) * v_in + beta * vision[:, t_r]
+            m_in = (1.0 - beta) * m_in + beta * motor[:, t_r]
+        v_ext = torch.cat([v_in.unsqueeze(1), vision[:, t_r + 1 : steps]], 1)  # (B, steps - t_r, H, W)
+        m_ext = torch.cat([m_in.unsqueeze(1), motor[:, t_r + 1 : steps]], 1)
+        second = net.rollout(State(u, v), steps - t_r, "closed", v_ext, m_ext, record, teacher_forcing=beta)
+        return Rollout(
+            vision=torch.cat([first.vision, second.vision], 1),
+            motor=torch.cat([first.motor, second.motor], 1),
+            motor_log=torch.cat([first.motor_log, second.motor_log], 1),
+            activations={k: torch.cat([x, second.activations[k]], 1) for k, x in first.activations.items()},
+            internal={k: torch.cat([x, second.internal[k]], 1) for k, x in first.internal.items()},
+            final=second.final,
         )
 
     @staticmethod
-    def drop_intentions(u0: dict[str, Tensor], p: float) -> dict[str, Tensor]:
+    def drop_intentions(u0: dict[str, Tensor], p: float, return_masks: bool = False) -> dict[str, Tensor]:
         """u^0 with, per sequence and with probability p, one pathway's layers set to the neutral 0.
 
         A draw r ~ U(0, 1) per sequence: r < p/2 neutralises the proprioceptive layers, p/2 <= r < p the
-        visual ones (torch's global generator, so seeded runs repeat).
+        visual ones (torch's global generator, so seeded runs repeat). With ``return_masks`` the
+        per-layer 0/1 multipliers (B, 1, ...) are returned instead.
         """
         ref = u0["PS"]
         r = torch.rand(ref.shape[0], device=ref.device)
@@ -185,7 +240,7 @@ class PVMDNNModule(L.LightningModule):
         out = {}
         for k, x in u0.items():
             m = keep["P" if k in PROPRIO_LAYERS else "V"].to(x.dtype).view(-1, *([1] * (x.dim() - 1)))
-            out[k] = x * m
+            out[k] = m if return_masks else x * m
         return out
 
     def current_teacher_forcing(self) -> float:
@@ -211,10 +266,16 @@ class PVMDNNModule(L.LightningModule):
             )
 
     def losses(
-        self, batch: dict[str, Tensor], teacher_forcing: float = 0.0, intention_dropout: float = 0.0
+        self,
+        batch: dict[str, Tensor],
+        teacher_forcing: float = 0.0,
+        intention_dropout: float = 0.0,
+        pathway_reset: float = 0.0,
     ) -> tuple[Rollout, Tensor, Tensor]:
         """(rollout, mean E_V, mean E_P) of a batch in closed loop (with the training aids, if given)."""
-        rollout = self.closed_loop(batch, teacher_forcing=teacher_forcing, intention_dropout=intention_dropout)
+        rollout = self.closed_loop(
+            batch, teacher_forcing=teacher_forcing, intention_dropout=intention_dropout, pathway_reset=pathway_reset
+        )
         e_v, e_p = prediction_errors(rollout, batch["vision"][:, 1:], batch["motor"][:, 1:])
         return rollout, e_v.mean(), e_p.mean()
 
@@ -234,7 +295,9 @@ class PVMDNNModule(L.LightningModule):
     # ------------------------------------------------------------------ Lightning hooks
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
         beta = self.current_teacher_forcing()
-        rollout, e_v, e_p = self.losses(batch, teacher_forcing=beta, intention_dropout=self.intention_dropout)
+        rollout, e_v, e_p = self.losses(
+            batch, teacher_forcing=beta, intention_dropout=self.intention_dropout, pathway_reset=self.pathway_reset
+        )
         self._check_finite("train", E_V=e_v, E_P=e_p)
         loss = self.weighted_loss(e_v, e_p)
         bs = batch["vision"].shape[0]

@@ -1,4 +1,4 @@
-"""PVMDNNModule's training aids: neutral-intention dropout and the teacher-forcing schedule."""
+"""PVMDNNModule's training aids: neutral-intention dropout, mid-sequence pathway resets, teacher forcing."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import torch
 from conftest import TINY_IMAGE, TINY_PROPRIO, TINY_VISUAL, smooth_sequences
 
 from pvmdnn.lightning_module import PVMDNNModule
-from pvmdnn.network import LAYERS, PROPRIO_LAYERS, VISUAL_LAYERS
+from pvmdnn.network import LAYERS, PROPRIO_LAYERS, VISUAL_LAYERS, State
 
 
 def make_module(**kwargs) -> PVMDNNModule:
@@ -54,7 +54,71 @@ def test_intention_dropout_changes_the_training_loss_only():
     torch.testing.assert_close(e_p2, e_p0)
 
 
-@pytest.mark.parametrize(("key", "value"), [("intention_dropout", 1.2), ("teacher_forcing", -0.1)])
+def tiny_batch(n: int = 4, length: int = 7) -> dict[str, torch.Tensor]:
+    vision, motor, _ = smooth_sequences(n, length, TINY_IMAGE)
+    return {"vision": torch.from_numpy(vision), "motor": torch.from_numpy(motor).float(), "idxd": torch.arange(n) % 4}
+
+
+@pytest.mark.parametrize("beta", [0.0, 0.5])
+def test_a_rollout_split_at_t_r_with_nothing_reset_is_the_plain_rollout(beta):
+    module, batch = make_module(), tiny_batch()
+    net, steps = module.network, batch["vision"].shape[1] - 1
+    u0 = net.learned_initial_internal(batch["idxd"])
+    plain = net.rollout(u0, steps, "closed", batch["vision"], batch["motor"], "all", teacher_forcing=beta)
+    split = module.rollout_with_reset(u0, batch["vision"], batch["motor"], steps, 3, 0.0, "all", teacher_forcing=beta)
+    torch.testing.assert_close(split.vision, plain.vision)
+    torch.testing.assert_close(split.motor_log, plain.motor_log)
+    for k in LAYERS:
+        torch.testing.assert_close(split.activations[k], plain.activations[k])
+
+
+def test_pathway_reset_restarts_exactly_one_pathway_from_neutral_at_t_r():
+    module, batch = make_module(), tiny_batch(n=40)
+    net, steps, t_r = module.network, batch["vision"].shape[1] - 1, 3
+    u0 = net.learned_initial_internal(batch["idxd"])
+    torch.manual_seed(3)
+    out = module.rollout_with_reset(u0, batch["vision"], batch["motor"], steps, t_r, 1.0)
+    plain = net.rollout(u0, t_r, "closed", batch["vision"], batch["motor"], "all")
+    torch.testing.assert_close(out.vision[:, :t_r], plain.vision)  # nothing changes before t_r
+    # The two possible continuations, built from the plain rollout's recorded state after step t_r - 1.
+    u = {k: x[:, -1] for k, x in plain.internal.items()}
+    v = {k: x[:, -1] for k, x in plain.activations.items()}
+    first = (plain.vision[:, -1].unsqueeze(1), plain.motor[:, -1].unsqueeze(1))
+    cont = {}
+    for name, layers in (("P", PROPRIO_LAYERS), ("V", VISUAL_LAYERS)):
+        st = State(
+            {k: x * 0 if k in layers else x for k, x in u.items()},
+            {k: x * 0 if k in layers else x for k, x in v.items()},
+        )
+        cont[name] = net.rollout(st, steps - t_r, "closed", *first)
+    close = {
+        name: ((out.vision[:, t_r:] - r.vision).abs().flatten(1).amax(1) < 1e-5)
+        & ((out.motor[:, t_r:] - r.motor).abs().flatten(1).amax(1) < 1e-5)
+        for name, r in cont.items()
+    }
+    assert bool((close["P"] ^ close["V"]).all())  # every sequence: exactly one pathway was reset (p = 1)
+    assert 8 < int(close["P"].sum()) < 32  # about half each
+
+
+def test_pathway_reset_trains_through_both_parts_as_the_reference_does():
+    batch = tiny_batch()
+    grads = {}
+    for impl in ("reference", "fast"):
+        module = make_module(impl=impl, pathway_reset=1.0).double()
+        b = {k: x.double() if x.is_floating_point() else x for k, x in batch.items()}
+        torch.manual_seed(5)
+        _, e_v, e_p = module.losses(b, teacher_forcing=0.3, pathway_reset=1.0)
+        (e_v + e_p).backward()
+        grads[impl] = {n: p.grad.clone() for n, p in module.named_parameters() if p.grad is not None}
+    assert grads["fast"].keys() == grads["reference"].keys()
+    assert any(k.startswith("network.initial_states") for k in grads["fast"])
+    for n, g in grads["reference"].items():
+        torch.testing.assert_close(grads["fast"][n], g, rtol=1e-7, atol=1e-9, msg=n)
+
+
+@pytest.mark.parametrize(
+    ("key", "value"), [("intention_dropout", 1.2), ("teacher_forcing", -0.1), ("pathway_reset", 2.0)]
+)
 def test_training_aid_values_are_checked(key, value):
     with pytest.raises(ValueError, match=f"model.{key} must be in"):
         make_module(**{key: value})
