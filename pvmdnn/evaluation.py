@@ -93,30 +93,54 @@ def generation_scores(
     return scores, r
 
 
-def coupling_scores(network: PVMDNN, codec: SoftmaxCodec, batch: dict[str, Tensor]) -> dict[str, float]:
+def coupling_scores(
+    network: PVMDNN, codec: SoftmaxCodec, batch: dict[str, Tensor], reset_step: int | None = None
+) -> dict[str, float]:
     """How much each pathway's generation depends on the other's intention (what cross-modal recall needs).
 
-    Closed-loop generation as in :func:`generation_scores`, but one pathway starts from the neutral
-    state u = 0 instead of its learned u^0, so that only the lateral V_S / P_S kernels can tell it
-    which primitive to generate:
+    Closed-loop generation as in :func:`generation_scores`, but one pathway is neutral (u = v = 0), so
+    that only the lateral V_S / P_S kernels can tell it which primitive to generate:
 
-    - ``vision_mse_visual_neutral``: the frames when only the proprioceptive pathway has its intention;
-    - ``joint_rmse_deg_proprio_neutral``: the joints when only the visual pathway has its intention.
+    - ``vision_mse_visual_neutral``: the frames when only the proprioceptive pathway starts with its
+      intention (the visual one from neutral at t = 0);
+    - ``joint_rmse_deg_proprio_neutral``: the joints when only the visual pathway starts with its intention;
+    - ``vision_mse_visual_reset`` / ``joint_rmse_deg_proprio_reset``: the same pathway reset to neutral
+      *mid-sequence*, after step t_r - 1 (:meth:`PVMDNN.rollout_with_reset`), scored on the steps from
+      t_r on: it must recover the ongoing primitive from the other pathway, as ERS on one modality must
+      when the observed primitive changes;
+    - ``vision_mse_from_reset`` / ``joint_rmse_deg_from_reset``: plain generation on those steps, for
+      comparison.
 
-    Compare them with :func:`generation_scores` (both intentions) and with the mean-frame yardstick.
+    Args:
+        network: The trained network.
+        codec: Decodes softmax codes to degrees.
+        batch: ``vision`` (B, L, H, W), ``motor`` (B, L, D, S), ``joints`` (B, L, D), ``idxd`` (B,).
+        reset_step: t_r, 1 <= t_r < L - 1 (default (L - 1) // 4).
     """
-    vision, motor = batch["vision"], batch["motor"]
+    vision, motor, joints = batch["vision"], batch["motor"], batch["joints"]
+    steps = vision.shape[1] - 1
+    t_r = max(1, steps // 4) if reset_step is None else int(reset_step)
     with torch.no_grad():
         u0 = network.learned_initial_internal(batch["idxd"])
 
         def generate(neutral: tuple[str, ...]) -> Rollout:
             u = {k: torch.zeros_like(x) if k in neutral else x for k, x in u0.items()}
-            return network.imagine(u, vision[:, 0], motor[:, 0], vision.shape[1] - 1)
+            return network.imagine(u, vision[:, 0], motor[:, 0], steps)
+
+        def reset(neutral: tuple[str, ...]) -> Rollout:
+            return network.rollout_with_reset(u0, steps, vision, motor, t_r, {k: 0.0 for k in neutral})
 
         visual_neutral, proprio_neutral = generate(VISUAL_LAYERS), generate(PROPRIO_LAYERS)
+        visual_reset, proprio_reset, plain = reset(VISUAL_LAYERS), reset(PROPRIO_LAYERS), generate(())
+    after = slice(t_r, None)  # entries t_r.. predict frames t_r+1..
     return {
         "vision_mse_visual_neutral": vision_mse(visual_neutral.vision, vision[:, 1:]),
-        "joint_rmse_deg_proprio_neutral": joint_rmse_deg(codec, proprio_neutral.motor, batch["joints"][:, 1:]),
+        "joint_rmse_deg_proprio_neutral": joint_rmse_deg(codec, proprio_neutral.motor, joints[:, 1:]),
+        "reset_step": float(t_r),
+        "vision_mse_visual_reset": vision_mse(visual_reset.vision[:, after], vision[:, t_r + 1 :]),
+        "joint_rmse_deg_proprio_reset": joint_rmse_deg(codec, proprio_reset.motor[:, after], joints[:, t_r + 1 :]),
+        "vision_mse_from_reset": vision_mse(plain.vision[:, after], vision[:, t_r + 1 :]),
+        "joint_rmse_deg_from_reset": joint_rmse_deg(codec, plain.motor[:, after], joints[:, t_r + 1 :]),
     }
 
 

@@ -22,7 +22,7 @@ from pvmdnn.evaluation import (
     outside_inference_mode,
     recognition_target,
 )
-from pvmdnn.network import PROPRIO_LAYERS, PVMDNN, Rollout, State, prediction_errors
+from pvmdnn.network import PROPRIO_LAYERS, PVMDNN, Rollout, prediction_errors
 
 SIZE_KEYS = ("image_size", "num_joints", "softmax_units", "num_sequences", "visual", "proprio")
 
@@ -182,49 +182,10 @@ class PVMDNNModule(L.LightningModule):
         vision, motor = batch["vision"], batch["motor"]
         steps = vision.shape[1] - 1
         if pathway_reset > 0 and steps >= 2:
-            t_r = int(torch.randint(1, steps, ()))
-            return self.rollout_with_reset(u0, vision, motor, steps, t_r, pathway_reset, record, teacher_forcing)
+            t_r = int(torch.randint(1, steps, ()))  # one reset step per batch
+            keep = self.drop_intentions(u0, pathway_reset, return_masks=True)
+            return self.network.rollout_with_reset(u0, steps, vision, motor, t_r, keep, record, teacher_forcing)
         return self.network.rollout(u0, steps, "closed", vision, motor, record, teacher_forcing=teacher_forcing)
-
-    def rollout_with_reset(
-        self,
-        u0: dict[str, Tensor],
-        vision: Tensor,
-        motor: Tensor,
-        steps: int,
-        t_r: int,
-        p: float,
-        record: tuple[str, ...] | str = (),
-        teacher_forcing: float = 0.0,
-    ) -> Rollout:
-        """A closed-loop rollout of ``steps`` steps in which, after step t_r - 1, pathways are reset.
-
-        Steps 0..t_r-1 run from u^0; then per sequence, with probability p, one pathway's u and v are
-        set to 0 (:meth:`drop_intentions`), and steps t_r..steps-1 continue from there with the input
-        the closed loop would have fed at t_r ((1-β)·prediction + β·target). BPTT runs through both parts.
-        """
-        beta = float(teacher_forcing)
-        net = self.network
-        first = net.rollout(u0, t_r, "closed", vision, motor, record, teacher_forcing=beta)
-        keep_u = self.drop_intentions(first.final.u, p, return_masks=True)
-        u = {k: x * keep_u[k] for k, x in first.final.u.items()}
-        v = {k: x * keep_u[k] for k, x in first.final.v.items()}
-        v_in = first.vision[:, -1]  # (B, H, W): the prediction of frame t_r
-        m_in = first.motor[:, -1]  # (B, D, S)
-        if beta > 0:
-            v_in = (1.0 - beta) * v_in + beta * vision[:, t_r]
-            m_in = (1.0 - beta) * m_in + beta * motor[:, t_r]
-        v_ext = torch.cat([v_in.unsqueeze(1), vision[:, t_r + 1 : steps]], 1)  # (B, steps - t_r, H, W)
-        m_ext = torch.cat([m_in.unsqueeze(1), motor[:, t_r + 1 : steps]], 1)
-        second = net.rollout(State(u, v), steps - t_r, "closed", v_ext, m_ext, record, teacher_forcing=beta)
-        return Rollout(
-            vision=torch.cat([first.vision, second.vision], 1),
-            motor=torch.cat([first.motor, second.motor], 1),
-            motor_log=torch.cat([first.motor_log, second.motor_log], 1),
-            activations={k: torch.cat([x, second.activations[k]], 1) for k, x in first.activations.items()},
-            internal={k: torch.cat([x, second.internal[k]], 1) for k, x in first.internal.items()},
-            final=second.final,
-        )
 
     @staticmethod
     def drop_intentions(u0: dict[str, Tensor], p: float, return_masks: bool = False) -> dict[str, Tensor]:

@@ -437,6 +437,57 @@ class PVMDNN(nn.Module):
             final=state,
         )
 
+    def rollout_with_reset(
+        self,
+        initial: State | dict[str, Tensor],
+        steps: int,
+        vision: Tensor,
+        motor: Tensor,
+        reset_step: int,
+        keep: dict[str, Tensor],
+        record: tuple[str, ...] | str = (),
+        teacher_forcing: float = 0.0,
+    ) -> Rollout:
+        """A closed-loop rollout in which some layers are reset to the neutral state at ``reset_step``.
+
+        Steps 0..t_r-1 (t_r = ``reset_step``) run from ``initial``; then u and v of every layer are
+        multiplied by ``keep[layer]`` (B, 1, ...) of 0/1 (0: reset to u = v = 0), and steps t_r..T-1
+        continue with the input the closed loop feeds at t_r ((1-β)·prediction of frame t_r + β·frame
+        t_r). Gradients flow through both parts. With every ``keep`` 1 it is :meth:`rollout` in
+        ``closed`` mode.
+
+        Args:
+            initial: As in :meth:`rollout`.
+            steps: Number of steps T.
+            vision: Frames (B, T_ext, H, W); only ``[:, 0]`` unless ``teacher_forcing`` > 0.
+            motor: Softmax codes (B, T_ext, D, S).
+            reset_step: t_r, 1 <= t_r < T.
+            keep: layer -> 0/1 multiplier broadcastable to (B, *layer_shape); missing layers are kept.
+            record: As in :meth:`rollout`.
+            teacher_forcing: β, as in :meth:`rollout`.
+        """
+        if not 1 <= reset_step < steps:
+            raise ValueError(f"reset_step must be in [1, {steps - 1}] for {steps} steps, got {reset_step}")
+        beta = float(teacher_forcing)
+        first = self.rollout(initial, reset_step, "closed", vision, motor, record, teacher_forcing=beta)
+        u = {k: x * keep[k] if k in keep else x for k, x in first.final.u.items()}
+        v = {k: x * keep[k] if k in keep else x for k, x in first.final.v.items()}
+        v_in, m_in = first.vision[:, -1], first.motor[:, -1]  # predictions of frame t_r: (B, H, W), (B, D, S)
+        if beta > 0:
+            v_in = (1.0 - beta) * v_in + beta * vision[:, reset_step]
+            m_in = (1.0 - beta) * m_in + beta * motor[:, reset_step]
+        v_ext = torch.cat([v_in.unsqueeze(1), vision[:, reset_step + 1 : steps]], 1)  # (B, T - t_r, H, W)
+        m_ext = torch.cat([m_in.unsqueeze(1), motor[:, reset_step + 1 : steps]], 1)  # (B, T - t_r, D, S)
+        second = self.rollout(State(u, v), steps - reset_step, "closed", v_ext, m_ext, record, teacher_forcing=beta)
+        return Rollout(
+            vision=torch.cat([first.vision, second.vision], 1),
+            motor=torch.cat([first.motor, second.motor], 1),
+            motor_log=torch.cat([first.motor_log, second.motor_log], 1),
+            activations={k: torch.cat([x, second.activations[k]], 1) for k, x in first.activations.items()},
+            internal={k: torch.cat([x, second.internal[k]], 1) for k, x in first.internal.items()},
+            final=second.final,
+        )
+
     def imagine(
         self,
         initial: State | dict[str, Tensor],

@@ -85,13 +85,19 @@ def write_markdown(path: Path, r: dict, argv: list[str]) -> None:
         "",
         "![generated frames](fig2b_frames.png)",
         "",
-        "The same generation with one pathway started from the neutral state instead of its learned",
-        "intention (it can only learn which primitive it is from the other pathway, through the lateral",
-        "V_S / P_S kernels, as in cross-modal recall):",
+        "The same generation with one pathway neutral (u = v = 0) instead of following its learned",
+        "intention: it can only learn which primitive it is from the other pathway, through the lateral",
+        "V_S / P_S kernels, as in cross-modal recall. *At t = 0*: the pathway starts neutral, scored over",
+        f"the whole sequence. *At t = {int(r['coupling']['reset_step'])}*: the pathway is reset mid-sequence"
+        " and must recover the ongoing primitive, scored from the reset on (plain generation on the same"
+        " steps beside it).",
         "",
-        "| visual pathway neutral: vision MSE | proprioceptive pathway neutral: joint RMSE (deg) |",
-        "|---|---|",
-        f"| {r['coupling']['vision_mse_visual_neutral']:.4g} | {r['coupling']['joint_rmse_deg_proprio_neutral']:.3g} |",
+        "| pathway made neutral | at t = 0 | reset mid-sequence | plain generation, same steps |",
+        "|---|---|---|---|",
+        f"| visual: vision MSE | {r['coupling']['vision_mse_visual_neutral']:.4g} "
+        f"| {r['coupling']['vision_mse_visual_reset']:.4g} | {r['coupling']['vision_mse_from_reset']:.4g} |",
+        f"| proprioceptive: joint RMSE (deg) | {r['coupling']['joint_rmse_deg_proprio_neutral']:.3g} "
+        f"| {r['coupling']['joint_rmse_deg_proprio_reset']:.3g} | {r['coupling']['joint_rmse_deg_from_reset']:.3g} |",
         "",
         "PCA of the learned initial states (Fig. 2c); silhouette of the three gesture types in the PC1-PC2 plane:",
         "",

@@ -36,3 +36,22 @@ def test_a_neutral_pathway_only_hears_the_other_through_the_lateral_kernels():
         for k in ("PF", "PM", "PS"):
             net.initial_states[k].mul_(-1.0)
         assert coupling_scores(net, codec, batch)["vision_mse_visual_neutral"] == cut
+
+
+def test_a_pathway_reset_mid_sequence_is_scored_from_the_reset_on():
+    net, codec, batch = tiny_network().double(), SoftmaxCodec(), batch_of(length=9)
+    scores = coupling_scores(net, codec, batch, reset_step=3)
+    assert scores["reset_step"] == 3
+    gen, _ = generation_scores(net, codec, batch)
+    assert scores["vision_mse_from_reset"] != gen["vision_mse"]  # scored on steps 3.. only
+    assert scores["vision_mse_visual_reset"] != scores["vision_mse_from_reset"]
+    assert scores["joint_rmse_deg_proprio_reset"] != scores["joint_rmse_deg_from_reset"]
+    with torch.no_grad():  # a reset layer is neutral: its old state no longer matters once V_S is cut off
+        net.k_p2v.zero_()
+        net.k_v2p.zero_()
+        cut = coupling_scores(net, codec, batch, reset_step=3)
+        for k in ("VF", "VM", "VS"):
+            net.initial_states[k].mul_(-1.0)
+        moved = coupling_scores(net, codec, batch, reset_step=3)
+    assert moved["joint_rmse_deg_proprio_reset"] == cut["joint_rmse_deg_proprio_reset"]  # P never hears V
+    assert moved["vision_mse_from_reset"] != cut["vision_mse_from_reset"]

@@ -65,19 +65,20 @@ def test_a_rollout_split_at_t_r_with_nothing_reset_is_the_plain_rollout(beta):
     net, steps = module.network, batch["vision"].shape[1] - 1
     u0 = net.learned_initial_internal(batch["idxd"])
     plain = net.rollout(u0, steps, "closed", batch["vision"], batch["motor"], "all", teacher_forcing=beta)
-    split = module.rollout_with_reset(u0, batch["vision"], batch["motor"], steps, 3, 0.0, "all", teacher_forcing=beta)
+    split = net.rollout_with_reset(u0, steps, batch["vision"], batch["motor"], 3, {}, "all", teacher_forcing=beta)
     torch.testing.assert_close(split.vision, plain.vision)
     torch.testing.assert_close(split.motor_log, plain.motor_log)
     for k in LAYERS:
         torch.testing.assert_close(split.activations[k], plain.activations[k])
 
 
-def test_pathway_reset_restarts_exactly_one_pathway_from_neutral_at_t_r():
+def test_rollout_with_reset_restarts_exactly_the_masked_pathway_from_neutral_at_t_r():
     module, batch = make_module(), tiny_batch(n=40)
     net, steps, t_r = module.network, batch["vision"].shape[1] - 1, 3
     u0 = net.learned_initial_internal(batch["idxd"])
     torch.manual_seed(3)
-    out = module.rollout_with_reset(u0, batch["vision"], batch["motor"], steps, t_r, 1.0)
+    keep = PVMDNNModule.drop_intentions(u0, 1.0, return_masks=True)
+    out = net.rollout_with_reset(u0, steps, batch["vision"], batch["motor"], t_r, keep)
     plain = net.rollout(u0, t_r, "closed", batch["vision"], batch["motor"], "all")
     torch.testing.assert_close(out.vision[:, :t_r], plain.vision)  # nothing changes before t_r
     # The two possible continuations, built from the plain rollout's recorded state after step t_r - 1.
@@ -97,6 +98,7 @@ def test_pathway_reset_restarts_exactly_one_pathway_from_neutral_at_t_r():
         for name, r in cont.items()
     }
     assert bool((close["P"] ^ close["V"]).all())  # every sequence: exactly one pathway was reset (p = 1)
+    assert torch.equal(close["P"], keep["PS"].flatten() == 0)
     assert 8 < int(close["P"].sum()) < 32  # about half each
 
 
@@ -114,6 +116,13 @@ def test_pathway_reset_trains_through_both_parts_as_the_reference_does():
     assert any(k.startswith("network.initial_states") for k in grads["fast"])
     for n, g in grads["reference"].items():
         torch.testing.assert_close(grads["fast"][n], g, rtol=1e-7, atol=1e-9, msg=n)
+
+
+def test_rollout_with_reset_checks_the_reset_step():
+    module, batch = make_module(), tiny_batch()
+    u0 = module.network.learned_initial_internal(batch["idxd"])
+    with pytest.raises(ValueError, match="reset_step must be in"):
+        module.network.rollout_with_reset(u0, 6, batch["vision"], batch["motor"], 6, {})
 
 
 @pytest.mark.parametrize(

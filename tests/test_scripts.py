@@ -84,7 +84,9 @@ def test_report_script_writes_results_and_figures(run_dir, tmp_path):
     results = json.loads((tmp_path / "results.json").read_text())
     assert set(results["experiment2"]) == set(CONDITIONS)
     assert results["experiment1"]["mean_frame_mse"] > 0
-    assert set(results["coupling"]) == {"vision_mse_visual_neutral", "joint_rmse_deg_proprio_neutral"}
+    assert {"vision_mse_visual_neutral", "joint_rmse_deg_proprio_neutral", "joint_rmse_deg_proprio_reset"} <= set(
+        results["coupling"]
+    )
     md = (tmp_path / "results.md").read_text()
     for fig in ("fig2b_joints.png", "fig2c_pca_VS.png", "fig3_ers_vision.png", "fig4_ers_vision.png"):
         assert fig in md and (tmp_path / fig).is_file()
