@@ -113,7 +113,10 @@ class ERSConfig:
         layers: The context layers whose window initial states U_{t-W} are optimised (the paper:
             all six). The others follow the warm-started trajectory unchanged; e.g. leaving out
             V_F and V_M keeps Adam's per-element steps from moving 15,432 visual states that
-            barely affect E_P when only proprioception is observed.
+            barely affect E_P when only proprioception is observed. Either one list for every
+            condition or a mapping modality -> list (``{"vision": [...], "motor": [...]}``; a
+            modality left out optimises all six), so that one batch can run the two conditions
+            with different layers.
     """
 
     window: int = 30
@@ -126,7 +129,7 @@ class ERSConfig:
     betas: tuple[float, float] = (0.9, 0.999)
     window_start_activation: Literal["context", "tanh"] = "context"
     unobserved_first_input: Literal["prediction", "observation"] = "prediction"
-    layers: tuple[str, ...] = LAYERS
+    layers: tuple[str, ...] | dict[str, tuple[str, ...]] = LAYERS
 
     def __post_init__(self) -> None:
         self.window = _integer_at_least("ers.window (W)", self.window, 1)
@@ -146,13 +149,38 @@ class ERSConfig:
             raise ValueError(
                 f"ers.window_start_activation must be 'context' or 'tanh', got {self.window_start_activation!r}"
             )
-        self.layers = tuple(self.layers)
-        if not self.layers or any(k not in LAYERS for k in self.layers):
-            raise ValueError(f"ers.layers must be a non-empty subset of {LAYERS}, got {self.layers!r}")
+        if isinstance(self.layers, dict):
+            bad = [m for m in self.layers if m not in MODALITIES]
+            if bad:
+                raise ValueError(f"ers.layers: unknown modalities {bad}; expected some of {MODALITIES}")
+            self.layers = {m: self._layer_list(f"ers.layers.{m}", x) for m, x in self.layers.items()}
+        else:
+            self.layers = self._layer_list("ers.layers", self.layers)
         if self.unobserved_first_input not in ("prediction", "observation"):
             raise ValueError(
                 f"ers.unobserved_first_input must be 'prediction' or 'observation', got {self.unobserved_first_input!r}"
             )
+
+    @staticmethod
+    def _layer_list(key: str, layers: Sequence[str]) -> tuple[str, ...]:
+        if isinstance(layers, str):
+            layers = [layers]
+        layers = tuple(layers)
+        if not layers or any(k not in LAYERS for k in layers):
+            raise ValueError(f"{key} must be a non-empty subset of {LAYERS}, got {layers!r}")
+        return layers
+
+    def layers_for(self, modality: str) -> tuple[str, ...]:
+        """The layers optimised when ``modality``'s error is minimised."""
+        if isinstance(self.layers, dict):
+            return self.layers.get(modality, LAYERS)
+        return self.layers
+
+    @property
+    def optimised_layers(self) -> tuple[str, ...]:
+        """Every layer that some modality optimises, in :data:`LAYERS` order."""
+        chosen = {k for m in MODALITIES for k in self.layers_for(m)}
+        return tuple(k for k in LAYERS if k in chosen)
 
     def modality_weights(self, modality: str) -> tuple[float, float]:
         """(w_V, w_P) of a named condition."""
@@ -291,6 +319,25 @@ class ErrorRegression:
             w = like.new_tensor([cfg.modality_weights(m) for m in names])
         return w.contiguous()
 
+    def layer_masks(self, w: Tensor, params: dict[str, Tensor]) -> dict[str, Tensor]:
+        """layer -> (B, 1, ...) 0/1: whether element b's condition optimises the layer (see ``ERSConfig.layers``).
+
+        An element's condition follows from its (w_V, w_P): vision only, proprioception only, or both.
+        Empty when one list of layers serves every condition.
+        """
+        cfg = self.config
+        if not isinstance(cfg.layers, dict):
+            return {}
+        names = [
+            "both" if a > 0 and b > 0 else "motor" if b > 0 else "vision" if a > 0 else "both" for a, b in w.tolist()
+        ]
+        masks = {}
+        for k in cfg.optimised_layers:
+            on = w.new_tensor([float(k in cfg.layers_for(m)) for m in names])  # (B,)
+            if not bool(on.all()):
+                masks[k] = on.view(-1, *([1] * (params[k].dim() - 1)))
+        return masks
+
     def _window_state(self, u: dict[str, Tensor], start: int) -> State:
         """The window's initial State from U_s (see the module docstring for the activations)."""
         if start == 0 or self.config.window_start_activation == "tanh":
@@ -372,6 +419,7 @@ class ErrorRegression:
         target_m: Tensor,
         w: Tensor,
         step: int = -1,
+        grad_masks: dict[str, Tensor] | None = None,
     ) -> Tensor:
         """``config.iterations`` Adam updates of the window's initial states U_s (in place).
 
@@ -385,6 +433,8 @@ class ErrorRegression:
             target_m: Cleaned proprioceptive targets, (B, n, D, S).
             w: (w_V, w_P) per element, (B, 2).
             step: The ERS time step t, for error messages.
+            grad_masks: layer -> 0/1 per element, (B, 1, ...): elements whose condition does not
+                optimise that layer get a zero gradient (and so, from zero moments, no Adam step).
 
         Returns:
             The window error E before the first update, (B,).
@@ -399,6 +449,9 @@ class ErrorRegression:
             if i == 0:
                 before = e.detach()
             e.sum().backward()  # summed over the batch: per-element gradients
+            if grad_masks:
+                for k, m in grad_masks.items():
+                    params[k].grad.mul_(m)
             try:
                 optimizer.step()
             except RuntimeError as exc:  # e.g. lr / (1 - β1^k) overflowing float32
@@ -416,10 +469,11 @@ class ErrorRegression:
         batch = vision.shape[0]
         big_w = cfg.window
         # Leaf tensors U_s (layer -> (B, *shape)): the only thing the optimiser touches.
+        optimised = cfg.optimised_layers
         params = {
-            k: x.detach().clone().requires_grad_(k in cfg.layers)
-            for k, x in net.neutral_initial_internal(batch).items()
+            k: x.detach().clone().requires_grad_(k in optimised) for k, x in net.neutral_initial_internal(batch).items()
         }
+        grad_masks = self.layer_masks(w, params)
         observed = (w > 0).view(batch, 2, 1, 1)  # [:, 0] masks (B, H, W) frames, [:, 1] (B, D, S) codes
         feed_prediction = cfg.unobserved_first_input == "prediction"
         first_v, first_m = vision[:, 0], motor[:, 0]  # inputs of the window's first step
@@ -443,13 +497,15 @@ class ErrorRegression:
                         first_m = torch.where(observed[:, 1], first_m, prev.motor[:, 0])
                 start = s
             if optimizer is None or not cfg.keep_moments:
-                optimizer = torch.optim.Adam([params[k] for k in cfg.layers], lr=cfg.lr, betas=cfg.betas)
+                optimizer = torch.optim.Adam([params[k] for k in optimised], lr=cfg.lr, betas=cfg.betas)
             v_in, m_in = first_v.unsqueeze(1), first_m.unsqueeze(1)  # (B, 1, H, W), (B, 1, D, S)
             target_v, target_m = vision[:, s + 1 : t + 1], motor[:, s + 1 : t + 1]  # frames s+1..t
             clean_v = torch.where(observed[:, 0, None], target_v, 0.0)  # (B, n, H, W)
             clean_m = torch.where(observed[:, 1, None], target_m, 0.0)  # (B, n, D, S)
             if n > 0:
-                err0[:, t] = self.optimise_window(params, optimizer, s, v_in, m_in, clean_v, clean_m, w, t)
+                err0[:, t] = self.optimise_window(
+                    params, optimizer, s, v_in, m_in, clean_v, clean_m, w, t, grad_masks=grad_masks
+                )
             with torch.no_grad():
                 # The optimised window, continued one step: output n predicts frame t+1.
                 r = net.rollout(self._window_state(params, s), n + 1, "closed", v_in, m_in, record="all")

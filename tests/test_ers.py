@@ -235,6 +235,8 @@ def test_entrainment_uses_only_the_named_modality(trained, modality, external, c
         ({"unobserved_first_input": "zeros"}, "unobserved_first_input"),
         ({"layers": ()}, "layers"),
         ({"layers": ("VS", "VX")}, "layers"),
+        ({"layers": {"touch": ("VS",)}}, "layers"),
+        ({"layers": {"motor": ()}}, "layers.motor"),
     ],
 )
 def test_config_validation(kwargs, key):
@@ -309,3 +311,21 @@ def test_only_the_chosen_layers_initial_states_are_optimised(trained):
     assert (res.window_error[:, 1:] <= res.window_error_initial[:, 1:] + 1e-4).all()
     everything = ErrorRegression(net, small_config(window=6, modality="motor")).run(vision[:1], motor[:1], steps=steps)
     assert everything.final_window_initial["VM"].abs().sum() > 0  # the default optimises all six
+
+
+def test_per_condition_layers_in_one_batch_match_each_condition_alone(trained):
+    net, vision, motor = trained
+    net = copy.deepcopy(net).double()
+    v, m = vision[:1].double().expand(2, -1, -1, -1), motor[:1].double().expand(2, -1, -1, -1)
+    layers = {"vision": ("VF", "VM", "VS", "PS"), "motor": ("PF", "PM", "PS")}
+    config = small_config(layers=layers)
+    assert config.optimised_layers == ("VF", "VM", "VS", "PF", "PM", "PS")
+    both = ErrorRegression(net, config).run(v, m, steps=7, modality=["vision", "motor"])
+    for i, cond in enumerate(("vision", "motor")):
+        alone = ErrorRegression(net, small_config(layers=layers[cond])).run(v[:1], m[:1], steps=7, modality=cond)
+        torch.testing.assert_close(both.vision[i : i + 1], alone.vision, rtol=0, atol=1e-10)
+        torch.testing.assert_close(both.motor[i : i + 1], alone.motor, rtol=0, atol=1e-10)
+        for k, x in alone.final_window_initial.items():
+            torch.testing.assert_close(both.final_window_initial[k][i : i + 1], x, rtol=0, atol=1e-10)
+    plain = ErrorRegression(net, small_config()).run(v[1:], m[1:], steps=7, modality="motor")
+    assert not torch.allclose(both.motor[1:], plain.motor)  # the mapping did change the motor condition
