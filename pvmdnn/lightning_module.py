@@ -22,7 +22,9 @@ from pvmdnn.evaluation import (
     outside_inference_mode,
     recognition_target,
 )
-from pvmdnn.network import PROPRIO_LAYERS, PVMDNN, Rollout, prediction_errors
+from pvmdnn.network import LAYERS, PROPRIO_LAYERS, PVMDNN, Rollout, prediction_errors
+
+FAST_LAYERS = ("VF", "VM", "PF", "PM")  # the layers below each pathway's slow one
 
 SIZE_KEYS = ("image_size", "num_joints", "softmax_units", "num_sequences", "visual", "proprio")
 
@@ -92,6 +94,11 @@ class PVMDNNModule(L.LightningModule):
             must then recover the *ongoing* primitive from the other one mid-sequence, which is what ERS on
             one modality needs when the observed primitive changes (the test sequences concatenate four).
             A training aid; the paper: 0 (the default).
+        fast_reset: Probability that a training sequence has the fast and middle layers of one pathway
+            (V_F, V_M or P_F, P_M, equal chance) reset to neutral at the same step t_r, its slow layer kept:
+            the pathway must regenerate the ongoing primitive from its slow layer, so the slow layer has to
+            keep carrying it (instead of settling into one state shared by all primitives) and is worth
+            inferring by ERS. A training aid; the paper: 0 (the default).
         motor_weight: w_P of the training loss (the paper: 1). E_V sums 3072 pixels per step and E_P
             20 softmax units, so with w_P = 1 the vision error dominates every shared weight,
             including the P pathway's through the P_S → V_S lateral kernel.
@@ -119,6 +126,7 @@ class PVMDNNModule(L.LightningModule):
         teacher_forcing_epochs: int | None = None,
         intention_dropout: float = 0.0,
         pathway_reset: float = 0.0,
+        fast_reset: float = 0.0,
     ) -> None:
         super().__init__()
         if image_log_every_n_epochs < 1:
@@ -156,6 +164,9 @@ class PVMDNNModule(L.LightningModule):
         if not 0.0 <= pathway_reset <= 1.0:
             raise ValueError(f"model.pathway_reset must be in [0, 1], got {pathway_reset}")
         self.pathway_reset = float(pathway_reset)
+        if not 0.0 <= fast_reset <= 1.0:
+            raise ValueError(f"model.fast_reset must be in [0, 1], got {fast_reset}")
+        self.fast_reset = float(fast_reset)
         self._recognition: RecognitionTarget | None = None
 
     # ------------------------------------------------------------------ closed-loop pass
@@ -166,14 +177,15 @@ class PVMDNNModule(L.LightningModule):
         teacher_forcing: float = 0.0,
         intention_dropout: float = 0.0,
         pathway_reset: float = 0.0,
+        fast_reset: float = 0.0,
     ) -> Rollout:
         """Closed-loop rollout of a batch from its learned initial states (the training pass).
 
         ``batch["vision"]`` (B, L, H, W), ``batch["motor"]`` (B, L, D, S), ``batch["idxd"]`` (B,);
         returns predictions for frames 1..L-1, (B, L-1, ...). ``teacher_forcing`` is β of
         :meth:`PVMDNN.rollout` (0: pure closed loop); ``intention_dropout`` the probability that a
-        sequence starts one pathway from neutral states, ``pathway_reset`` the probability that one
-        pathway is reset to neutral mid-sequence (see the class).
+        sequence starts one pathway from neutral states, ``pathway_reset`` / ``fast_reset`` the
+        probabilities that one pathway / its fast and middle layers are reset mid-sequence (see the class).
         """
         self._check_batch(batch)
         u0 = self.network.learned_initial_internal(batch["idxd"])
@@ -181,26 +193,32 @@ class PVMDNNModule(L.LightningModule):
             u0 = self.drop_intentions(u0, intention_dropout)
         vision, motor = batch["vision"], batch["motor"]
         steps = vision.shape[1] - 1
-        if pathway_reset > 0 and steps >= 2:
+        if (pathway_reset > 0 or fast_reset > 0) and steps >= 2:
             t_r = int(torch.randint(1, steps, ()))  # one reset step per batch
             keep = self.drop_intentions(u0, pathway_reset, return_masks=True)
+            if fast_reset > 0:
+                fast = self.drop_intentions(u0, fast_reset, return_masks=True, layers=FAST_LAYERS)
+                keep = {k: m * fast[k] for k, m in keep.items()}
             return self.network.rollout_with_reset(u0, steps, vision, motor, t_r, keep, record, teacher_forcing)
         return self.network.rollout(u0, steps, "closed", vision, motor, record, teacher_forcing=teacher_forcing)
 
     @staticmethod
-    def drop_intentions(u0: dict[str, Tensor], p: float, return_masks: bool = False) -> dict[str, Tensor]:
+    def drop_intentions(
+        u0: dict[str, Tensor], p: float, return_masks: bool = False, layers: tuple[str, ...] = LAYERS
+    ) -> dict[str, Tensor]:
         """u^0 with, per sequence and with probability p, one pathway's layers set to the neutral 0.
 
         A draw r ~ U(0, 1) per sequence: r < p/2 neutralises the proprioceptive layers, p/2 <= r < p the
-        visual ones (torch's global generator, so seeded runs repeat). With ``return_masks`` the
-        per-layer 0/1 multipliers (B, 1, ...) are returned instead.
+        visual ones (torch's global generator, so seeded runs repeat); only layers in ``layers`` are
+        touched. With ``return_masks`` the per-layer 0/1 multipliers (B, 1, ...) are returned instead.
         """
         ref = u0["PS"]
         r = torch.rand(ref.shape[0], device=ref.device)
         keep = {"P": r >= p / 2, "V": (r < p / 2) | (r >= p)}  # (B,) bool
         out = {}
         for k, x in u0.items():
-            m = keep["P" if k in PROPRIO_LAYERS else "V"].to(x.dtype).view(-1, *([1] * (x.dim() - 1)))
+            m = keep["P" if k in PROPRIO_LAYERS else "V"] | (k not in layers)
+            m = m.to(x.dtype).view(-1, *([1] * (x.dim() - 1)))
             out[k] = m if return_masks else x * m
         return out
 
@@ -232,10 +250,15 @@ class PVMDNNModule(L.LightningModule):
         teacher_forcing: float = 0.0,
         intention_dropout: float = 0.0,
         pathway_reset: float = 0.0,
+        fast_reset: float = 0.0,
     ) -> tuple[Rollout, Tensor, Tensor]:
         """(rollout, mean E_V, mean E_P) of a batch in closed loop (with the training aids, if given)."""
         rollout = self.closed_loop(
-            batch, teacher_forcing=teacher_forcing, intention_dropout=intention_dropout, pathway_reset=pathway_reset
+            batch,
+            teacher_forcing=teacher_forcing,
+            intention_dropout=intention_dropout,
+            pathway_reset=pathway_reset,
+            fast_reset=fast_reset,
         )
         e_v, e_p = prediction_errors(rollout, batch["vision"][:, 1:], batch["motor"][:, 1:])
         return rollout, e_v.mean(), e_p.mean()
@@ -257,7 +280,11 @@ class PVMDNNModule(L.LightningModule):
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
         beta = self.current_teacher_forcing()
         rollout, e_v, e_p = self.losses(
-            batch, teacher_forcing=beta, intention_dropout=self.intention_dropout, pathway_reset=self.pathway_reset
+            batch,
+            teacher_forcing=beta,
+            intention_dropout=self.intention_dropout,
+            pathway_reset=self.pathway_reset,
+            fast_reset=self.fast_reset,
         )
         self._check_finite("train", E_V=e_v, E_P=e_p)
         loss = self.weighted_loss(e_v, e_p)
