@@ -6,7 +6,7 @@ import pytest
 import torch
 from conftest import TINY_IMAGE, TINY_PROPRIO, TINY_VISUAL, smooth_sequences
 
-from pvmdnn.lightning_module import PVMDNNModule
+from pvmdnn.lightning_module import FAST_LAYERS, PVMDNNModule
 from pvmdnn.network import LAYERS, PROPRIO_LAYERS, VISUAL_LAYERS, State
 
 
@@ -35,6 +35,28 @@ def test_intention_dropout_neutralises_one_pathway_per_dropped_sequence():
     assert not (p_dropped & v_dropped).any()  # never both pathways
     assert 30 < p_dropped.sum() < 70 and 30 < v_dropped.sum() < 70  # about p/2 = 25% each of 200
     assert PVMDNNModule.drop_intentions(u0, 0.0)["VS"].equal(u0["VS"])
+
+
+def test_a_fast_reset_mask_spares_the_slow_layers():
+    module = make_module()
+    u0 = module.network.learned_initial_internal(torch.arange(4).repeat(50))
+    torch.manual_seed(2)
+    keep = PVMDNNModule.drop_intentions(u0, 0.6, return_masks=True, layers=FAST_LAYERS)
+    assert bool((keep["VS"] == 1).all()) and bool((keep["PS"] == 1).all())
+    reset_v, reset_p = keep["VF"].flatten() == 0, keep["PF"].flatten() == 0
+    assert torch.equal(keep["VM"].flatten() == 0, reset_v) and torch.equal(keep["PM"].flatten() == 0, reset_p)
+    assert not (reset_v & reset_p).any() and 40 < int(reset_v.sum()) < 80 and 40 < int(reset_p.sum()) < 80
+
+
+def test_fast_reset_changes_the_training_loss_only_after_the_reset():
+    module, batch = make_module(fast_reset=1.0), tiny_batch(n=8)
+    torch.manual_seed(0)
+    r = module.closed_loop(batch, fast_reset=1.0)
+    torch.manual_seed(0)
+    t_r = int(torch.randint(1, batch["vision"].shape[1] - 1, ()))
+    plain = module.closed_loop(batch)
+    torch.testing.assert_close(r.vision[:, :t_r], plain.vision[:, :t_r])
+    assert not torch.allclose(r.vision[:, t_r:], plain.vision[:, t_r:])
 
 
 def test_intention_dropout_changes_the_training_loss_only():
@@ -126,7 +148,8 @@ def test_rollout_with_reset_checks_the_reset_step():
 
 
 @pytest.mark.parametrize(
-    ("key", "value"), [("intention_dropout", 1.2), ("teacher_forcing", -0.1), ("pathway_reset", 2.0)]
+    ("key", "value"),
+    [("intention_dropout", 1.2), ("teacher_forcing", -0.1), ("pathway_reset", 2.0), ("fast_reset", -1.0)],
 )
 def test_training_aid_values_are_checked(key, value):
     with pytest.raises(ValueError, match=f"model.{key} must be in"):
