@@ -15,7 +15,7 @@ from torch import Tensor
 
 from pvmdnn.codec import SoftmaxCodec
 from pvmdnn.ers import ErrorRegression, ERSConfig, ERSResult, entrain
-from pvmdnn.network import PROPRIO_LAYERS, PVMDNN, VISUAL_LAYERS, Rollout
+from pvmdnn.network import LAYERS, PROPRIO_LAYERS, PVMDNN, VISUAL_LAYERS, Rollout
 from pvmdnn.recognition import Reference, build_reference, gesture_accuracy, nearest_labels, segment_accuracy
 
 #: Experiment 2's four conditions: name -> (kind, modality).
@@ -51,6 +51,36 @@ def recognition_target(
         network, train_batch["vision"], train_batch["motor"], train_batch["idxd"], train_batch["idxd"], layers=layers
     )
     return RecognitionTarget(ref, gesture_of, names)
+
+
+def recognition_targets(
+    network: PVMDNN,
+    train_batch: dict[str, Tensor],
+    gestures: Sequence[str],
+    layers: Sequence[str] | dict[str, Sequence[str]] = ("VS", "PS"),
+) -> dict[str, RecognitionTarget]:
+    """One :func:`recognition_target` per Experiment 2 condition.
+
+    Args:
+        network: The trained network.
+        train_batch: Every training sequence (see :func:`recognition_target`).
+        gestures: Gesture type of each primitive.
+        layers: The layers whose activations are compared: one list for every condition, or a mapping
+            modality -> list (``{"vision": [VF, VM, VS], "motor": [PF, PM, PS]}``) that scores the ERS and
+            the entrainment condition of a modality on the same layers; a modality left out uses V_S, P_S.
+
+    Returns:
+        condition -> target (conditions with the same layers share one).
+    """
+    built: dict[tuple[str, ...], RecognitionTarget] = {}
+    out = {}
+    for condition, (_, modality) in CONDITIONS.items():
+        chosen = layers.get(modality, ("VS", "PS")) if isinstance(layers, dict) else layers
+        key = tuple(chosen)
+        if key not in built:
+            built[key] = recognition_target(network, train_batch, gestures, key)
+        out[condition] = built[key]
+    return out
 
 
 def outside_inference_mode(batch: dict[str, Tensor], device: torch.device | str | None = None) -> dict[str, Tensor]:
@@ -169,7 +199,7 @@ def experiment2_scores(
     codec: SoftmaxCodec,
     batch: dict[str, Tensor],
     config: ERSConfig,
-    target: RecognitionTarget | None,
+    target: RecognitionTarget | dict[str, RecognitionTarget] | None,
     conditions: Sequence[str] = tuple(CONDITIONS),
     steps: int | None = None,
     progress=None,
@@ -182,7 +212,8 @@ def experiment2_scores(
         codec: Decodes predicted softmax codes to degrees.
         batch: ``vision`` (B, L, H, W), ``motor`` (B, L, D, S), ``joints`` (B, L, D), ``labels`` (B, L).
         config: ERS settings (W, iterations, lr, ...).
-        target: Recognition reference (``None`` skips recognition: NaN scores).
+        target: Recognition reference, or one per condition (:func:`recognition_targets`); ``None``
+            skips recognition (NaN scores).
         conditions: A subset of :data:`CONDITIONS`.
         steps: ERS time steps per sequence (default: all but the last frame).
         progress: Passed to :meth:`ErrorRegression.run`.
@@ -197,7 +228,9 @@ def experiment2_scores(
     vision, motor = batch["vision"], batch["motor"]
     length = vision.shape[1]
     steps = length - 1 if steps is None else min(int(steps), length - 1)
-    base = ("VS", "PS") if target is None else tuple(target.reference.layers)
+    targets = target if isinstance(target, dict) else {c: target for c in conditions}
+    needed = {k for c in conditions if targets.get(c) is not None for k in targets[c].reference.layers}
+    base = tuple(k for k in LAYERS if k in needed) or ("VS", "PS")
     record = base + tuple(k for k in record if k not in base)
     results: dict[str, ERSResult] = {}
     ers_conditions = [c for c in conditions if CONDITIONS[c][0] == "ers"]
@@ -218,5 +251,5 @@ def experiment2_scores(
     for c in conditions:
         if CONDITIONS[c][0] == "entrain":
             results[c] = entrain(network, vision, motor, CONDITIONS[c][1], record=record, steps=steps)
-    scores = {c: _condition_scores(results[c], batch, codec, target, config.window) for c in conditions}
+    scores = {c: _condition_scores(results[c], batch, codec, targets.get(c), config.window) for c in conditions}
     return scores, results

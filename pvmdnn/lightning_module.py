@@ -20,7 +20,7 @@ from pvmdnn.evaluation import (
     RecognitionTarget,
     experiment2_scores,
     outside_inference_mode,
-    recognition_target,
+    recognition_targets,
 )
 from pvmdnn.network import LAYERS, PROPRIO_LAYERS, PVMDNN, Rollout, prediction_errors
 
@@ -76,6 +76,10 @@ class PVMDNNModule(L.LightningModule):
         test_conditions: Experiment 2 conditions that ``trainer.test`` scores (default all four:
             ``ers_vision``, ``ers_motor``, ``entrain_vision``, ``entrain_motor``).
         test_steps: ERS time steps per test sequence (default: the whole sequence).
+        recognition_layers: The layers whose activations ``trainer.test`` compares with the training
+            primitives' to recognise the primitive: one list for every condition (default the slow
+            layers V_S, P_S), or a mapping modality -> list that scores the ERS and the entrainment
+            condition of a modality on the same layers (e.g. ``{vision: [VF, VM, VS], motor: [PF, PM, PS]}``).
         vision_weight: w_V of the training loss (the paper: 1).
         teacher_forcing: β at the first epoch: during training a fed-back input at t > 0 is
             (1 - β)·prediction + β·target (the MTRNN papers' mix of closed- and open-loop input).
@@ -120,6 +124,7 @@ class PVMDNNModule(L.LightningModule):
         ers: ERSConfig | None = None,
         test_conditions: list[str] | None = None,
         test_steps: int | None = None,
+        recognition_layers: list[str] | dict[str, list[str]] | None = None,
         vision_weight: float = 1.0,
         motor_weight: float = 1.0,
         teacher_forcing: float = 0.0,
@@ -167,7 +172,16 @@ class PVMDNNModule(L.LightningModule):
         if not 0.0 <= fast_reset <= 1.0:
             raise ValueError(f"model.fast_reset must be in [0, 1], got {fast_reset}")
         self.fast_reset = float(fast_reset)
-        self._recognition: RecognitionTarget | None = None
+        layers = recognition_layers or ["VS", "PS"]
+        per_modality = layers if isinstance(layers, dict) else {"vision": layers, "motor": layers}
+        for modality, chosen in per_modality.items():
+            if modality not in ("vision", "motor") or not chosen or any(k not in LAYERS for k in chosen):
+                raise ValueError(
+                    f"model.recognition_layers: {modality!r}: {chosen!r} is not valid; expected a non-empty list "
+                    f"of {list(LAYERS)}, or a mapping from 'vision' / 'motor' to such lists"
+                )
+        self.recognition_layers = layers
+        self._recognition: dict[str, RecognitionTarget] | None = None
 
     # ------------------------------------------------------------------ closed-loop pass
     def closed_loop(
@@ -313,7 +327,9 @@ class PVMDNNModule(L.LightningModule):
             return  # no training sequences to recognise: recognition scores are NaN
         train = outside_inference_mode(dm.training_batch(), self.device)
         with torch.inference_mode(False):
-            self._recognition = recognition_target(self.network, train, dm.sequence_info["gesture"])
+            self._recognition = recognition_targets(
+                self.network, train, dm.sequence_info["gesture"], self.recognition_layers
+            )
 
     def test_step(self, batch: dict[str, Tensor], batch_idx: int) -> None:
         """Experiment 2: ERS (visual / proprioceptive PE) and sensory entrainment on test sequences.

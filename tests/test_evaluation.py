@@ -1,4 +1,4 @@
-"""pvmdnn.evaluation.coupling_scores: generation with one pathway's intention taken away."""
+"""pvmdnn.evaluation: coupling scores (one pathway's intention taken away) and per-condition recognition."""
 
 from __future__ import annotations
 
@@ -6,7 +6,8 @@ import torch
 from conftest import TINY_IMAGE, smooth_sequences, tiny_network
 
 from pvmdnn.codec import SoftmaxCodec
-from pvmdnn.evaluation import coupling_scores, generation_scores
+from pvmdnn.ers import ERSConfig
+from pvmdnn.evaluation import CONDITIONS, coupling_scores, experiment2_scores, generation_scores, recognition_targets
 
 
 def batch_of(n: int = 3, length: int = 8) -> dict[str, torch.Tensor]:
@@ -55,3 +56,21 @@ def test_a_pathway_reset_mid_sequence_is_scored_from_the_reset_on():
         moved = coupling_scores(net, codec, batch, reset_step=3)
     assert moved["joint_rmse_deg_proprio_reset"] == cut["joint_rmse_deg_proprio_reset"]  # P never hears V
     assert moved["vision_mse_from_reset"] != cut["vision_mse_from_reset"]
+
+
+def test_each_condition_is_recognised_on_the_layers_named_for_its_modality():
+    net, codec = tiny_network().double(), SoftmaxCodec()
+    train = batch_of(n=3, length=8)
+    test = {**train, "labels": train["idxd"].view(-1, 1).expand(-1, 8).contiguous()}
+    layers = {"vision": ["VS"], "motor": ["PF", "PS"]}
+    targets = recognition_targets(net, train, ["a", "b", "a"], layers)
+    assert targets["ers_vision"] is targets["entrain_vision"] and targets["ers_motor"] is targets["entrain_motor"]
+    assert targets["ers_vision"].reference.layers == ("VS",)
+    assert targets["entrain_motor"].reference.layers == ("PF", "PS")
+    config = ERSConfig(window=2, iterations=2)
+    mixed, results = experiment2_scores(net, codec, test, config, targets, steps=6)
+    assert {"VS", "PF", "PS"} <= set(results["ers_motor"].activations)
+    for condition in CONDITIONS:
+        alone, _ = experiment2_scores(net, codec, test, config, targets[condition], [condition], steps=6)
+        assert mixed[condition]["recognition_acc"] == alone[condition]["recognition_acc"], condition
+        assert mixed[condition]["gesture_type_acc"] == alone[condition]["gesture_type_acc"], condition

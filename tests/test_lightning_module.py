@@ -154,3 +154,9 @@ def test_rollout_with_reset_checks_the_reset_step():
 def test_training_aid_values_are_checked(key, value):
     with pytest.raises(ValueError, match=f"model.{key} must be in"):
         make_module(**{key: value})
+
+
+@pytest.mark.parametrize("layers", [["VS", "QQ"], {"touch": ["VS"]}, {"motor": []}])
+def test_recognition_layers_are_checked(layers):
+    with pytest.raises(ValueError, match="model.recognition_layers"):
+        make_module(recognition_layers=layers)
