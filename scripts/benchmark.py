@@ -15,6 +15,11 @@ Workloads (Table 1 network unless ``--tiny``):
   when it is available, else 50 iterations of rollout / loss / backward / Adam.
 * ``generate``: closed-loop generation of 16 x 80 steps without gradients.
 
+Also reports the arithmetic each workload needs (FLOPs of the reference's ops, counted once with
+``torch.utils.flop_counter``: the fast path computes the same terms plus some zero taps), the
+resulting GFLOP/s of both implementations, and the GFLOP/s of one large matmul on the same
+threads: how far the tiny convolutions of Table 1 are from what this CPU does on friendly shapes.
+
 Also reports the peak RSS of a Table-1 training epoch of each implementation, measured in a
 fresh child process (its VmHWM, else ``resource.getrusage(...).ru_maxrss``), and writes
 everything as JSON.
@@ -203,6 +208,41 @@ def time_pair(make, repeats: int, warmup: int, device: torch.device) -> dict:
     }
 
 
+# ---------------------------------------------------------------------------- arithmetic
+def count_flops(run) -> int:
+    """FLOPs of the aten ops (forward and backward) of one call of ``run``."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as counter:
+        run()
+    return int(counter.get_total_flops())
+
+
+def workload_flops(net: PVMDNN, vision, motor, steps: int, window: int, iterations: int) -> dict[str, int]:
+    """FLOPs of every workload on the reference implementation (ERS from 1- and 2-iteration counts)."""
+    flops = {
+        "train_epoch": count_flops(TrainEpoch(net, vision, motor, steps)),
+        "generate": count_flops(Generate(net, vision, motor, steps)),
+    }
+    for b in (1, 8):
+        one, two = (count_flops(ERSStep(net, vision[:b], motor[:b], window, k)) for k in (1, 2))
+        flops[f"ers_step_b{b}"] = one + (iterations - 1) * (two - one)
+    return flops
+
+
+def matmul_gflops(device: torch.device, n: int = 1024, repeats: int = 10) -> float:
+    """GFLOP/s of an n x n float32 matmul: what the CPU (or GPU) does on friendly shapes."""
+    a, b = torch.randn(n, n, device=device), torch.randn(n, n, device=device)
+    for _ in range(3):
+        a @ b
+    sync(device)
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        a @ b
+    sync(device)
+    return 2 * n**3 * repeats / (time.perf_counter() - t0) / 1e9
+
+
 # ---------------------------------------------------------------------------- peak RSS
 def rss_child(impl: str, tiny: bool, threads: int) -> None:
     """Entry of the child process: one training epoch, then print the peak RSS in KiB (allocator set in main)."""
@@ -312,6 +352,12 @@ def main(argv: list[str] | None = None) -> dict:
         lambda impl: Generate(nets[impl], vision, motor, steps), repeats, args.warmup, device
     )
     scaling = {impl: results["ers_step_b8"][f"{impl}_s"] / results["ers_step_b1"][f"{impl}_s"] for impl in IMPLS}
+    flops = workload_flops(nets["reference"], vision, motor, steps, window, iterations)
+    for key, n in flops.items():
+        r = results[key]
+        r["gflop"] = n / 1e9
+        r["reference_gflops"], r["fast_gflops"] = n / r["reference_s"] / 1e9, n / r["fast_s"] / 1e9
+    gemm = matmul_gflops(device)
 
     rss = {
         impl: (None if args.no_rss or device.type != "cpu" else peak_rss(impl, tiny, args.threads)) for impl in IMPLS
@@ -341,6 +387,7 @@ def main(argv: list[str] | None = None) -> dict:
         "closed_loop_max_abs_diff": max_diff,
         "results": results,
         "ers_b8_over_b1": scaling,
+        "matmul_1024_gflops": gemm,
         "peak_rss_mib": rss,
     }
     rows = [
@@ -349,13 +396,17 @@ def main(argv: list[str] | None = None) -> dict:
         ("ers_step_b8", f"ERS time step, batch 8 (W={window}, {iterations} it)"),
         ("generate", f"closed-loop generation {batch}x{steps}, no grad"),
     ]
-    print(f"\n{'workload':44s} {'reference':>12s} {'fast':>12s} {'ratio':>8s} {'CPU-time ratio':>15s}")
+    print(
+        f"\n{'workload':44s} {'reference':>12s} {'fast':>12s} {'ratio':>8s} {'CPU-time ratio':>15s} "
+        f"{'GFLOP':>7s} {'GFLOP/s ref':>12s} {'fast':>6s}"
+    )
     for key, label in rows:
         r = results[key]
         print(
             f"{label:44s} {r['reference_s'] * 1e3:10.1f}ms {r['fast_s'] * 1e3:10.1f}ms {r['ratio']:7.2f}x "
-            f"{r['cpu_ratio']:14.2f}x"
+            f"{r['cpu_ratio']:14.2f}x {r['gflop']:7.2f} {r['reference_gflops']:12.1f} {r['fast_gflops']:6.1f}"
         )
+    print(f"{'1024 x 1024 matmul, same threads (GFLOP/s)':44s} {gemm:11.1f}")
     print(f"{'ERS batch 8 / batch 1':44s} {scaling['reference']:11.2f}x {scaling['fast']:11.2f}x")
     if any(v is not None for v in rss.values()):
         print(

@@ -299,6 +299,10 @@ def test_benchmark_smoke(tmp_path):
     assert data["config"]["threads"] == 1
     assert set(data["peak_rss_mib"]) == {"reference", "fast"}
     assert data["closed_loop_max_abs_diff"] < 1e-4
+    res = data["results"]
+    assert res["train_epoch"]["gflop"] > res["generate"]["gflop"] > 0  # training adds BPTT to the same rollout
+    assert 7 < res["ers_step_b8"]["gflop"] / res["ers_step_b1"]["gflop"] < 8.5  # arithmetic grows with the batch
+    assert data["matmul_1024_gflops"] > 0
 
 
 def test_deepcopied_network():
