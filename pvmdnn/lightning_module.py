@@ -25,6 +25,7 @@ from pvmdnn.evaluation import (
 from pvmdnn.network import LAYERS, PROPRIO_LAYERS, PVMDNN, Rollout, prediction_errors
 
 FAST_LAYERS = ("VF", "VM", "PF", "PM")  # the layers below each pathway's slow one
+SLOW_LAYERS = ("VS", "PS")
 
 SIZE_KEYS = ("image_size", "num_joints", "softmax_units", "num_sequences", "visual", "proprio")
 
@@ -103,6 +104,11 @@ class PVMDNNModule(L.LightningModule):
             the pathway must regenerate the ongoing primitive from its slow layer, so the slow layer has to
             keep carrying it (instead of settling into one state shared by all primitives) and is worth
             inferring by ERS. A training aid; the paper: 0 (the default).
+        slow_state_penalty: λ of an activity penalty added to the training loss, λ Σ_t (mean_i (u_i^t)² of V_S +
+            mean_i (u_i^t)² of P_S) per sequence: it keeps the slow layers' internal states out of the tanh's
+            flat tails, where a layer no longer responds to its inputs (the lateral V_S → P_S drive was found to
+            push P_S to |u| ≈ 50, one saturated state for every primitive, which neither the lateral kernels nor
+            ERS can move). Logged as ``train/slow_state_penalty``. The paper: 0 (the default).
         motor_weight: w_P of the training loss (the paper: 1). E_V sums 3072 pixels per step and E_P
             20 softmax units, so with w_P = 1 the vision error dominates every shared weight,
             including the P pathway's through the P_S → V_S lateral kernel.
@@ -132,6 +138,7 @@ class PVMDNNModule(L.LightningModule):
         intention_dropout: float = 0.0,
         pathway_reset: float = 0.0,
         fast_reset: float = 0.0,
+        slow_state_penalty: float = 0.0,
     ) -> None:
         super().__init__()
         if image_log_every_n_epochs < 1:
@@ -172,6 +179,9 @@ class PVMDNNModule(L.LightningModule):
         if not 0.0 <= fast_reset <= 1.0:
             raise ValueError(f"model.fast_reset must be in [0, 1], got {fast_reset}")
         self.fast_reset = float(fast_reset)
+        if not (slow_state_penalty >= 0 and slow_state_penalty < float("inf")):
+            raise ValueError(f"model.slow_state_penalty must be a finite number >= 0, got {slow_state_penalty}")
+        self.slow_state_penalty = float(slow_state_penalty)
         layers = recognition_layers or ["VS", "PS"]
         per_modality = layers if isinstance(layers, dict) else {"vision": layers, "motor": layers}
         for modality, chosen in per_modality.items():
@@ -236,6 +246,12 @@ class PVMDNNModule(L.LightningModule):
             out[k] = m if return_masks else x * m
         return out
 
+    @staticmethod
+    def slow_state_activity(rollout: Rollout) -> Tensor:
+        """Σ_t (mean_i (u_i^t)² of V_S + mean_i (u_i^t)² of P_S), averaged over the batch (recorded u needed)."""
+        per_layer = [rollout.internal[k].pow(2).flatten(2).mean(2).sum(1) for k in SLOW_LAYERS]  # (B,) each
+        return torch.stack(per_layer).sum(0).mean()
+
     def current_teacher_forcing(self) -> float:
         """β of this training epoch: ``teacher_forcing`` falling linearly to 0 over ``teacher_forcing_epochs``."""
         if self.teacher_forcing_epochs is None:
@@ -265,10 +281,12 @@ class PVMDNNModule(L.LightningModule):
         intention_dropout: float = 0.0,
         pathway_reset: float = 0.0,
         fast_reset: float = 0.0,
+        record: tuple[str, ...] = (),
     ) -> tuple[Rollout, Tensor, Tensor]:
         """(rollout, mean E_V, mean E_P) of a batch in closed loop (with the training aids, if given)."""
         rollout = self.closed_loop(
             batch,
+            record=record,
             teacher_forcing=teacher_forcing,
             intention_dropout=intention_dropout,
             pathway_reset=pathway_reset,
@@ -299,10 +317,15 @@ class PVMDNNModule(L.LightningModule):
             intention_dropout=self.intention_dropout,
             pathway_reset=self.pathway_reset,
             fast_reset=self.fast_reset,
+            record=SLOW_LAYERS if self.slow_state_penalty > 0 else (),
         )
         self._check_finite("train", E_V=e_v, E_P=e_p)
         loss = self.weighted_loss(e_v, e_p)
         bs = batch["vision"].shape[0]
+        if self.slow_state_penalty > 0:
+            penalty = self.slow_state_penalty * self.slow_state_activity(rollout)
+            loss = loss + penalty
+            self.log("train/slow_state_penalty", penalty, batch_size=bs)
         if self.teacher_forcing > 0:
             self.log("train/teacher_forcing", beta, batch_size=bs)
         self.log("train/loss", loss, prog_bar=True, batch_size=bs)

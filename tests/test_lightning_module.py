@@ -149,10 +149,16 @@ def test_rollout_with_reset_checks_the_reset_step():
 
 @pytest.mark.parametrize(
     ("key", "value"),
-    [("intention_dropout", 1.2), ("teacher_forcing", -0.1), ("pathway_reset", 2.0), ("fast_reset", -1.0)],
+    [
+        ("intention_dropout", 1.2),
+        ("teacher_forcing", -0.1),
+        ("pathway_reset", 2.0),
+        ("fast_reset", -1.0),
+        ("slow_state_penalty", -1.0),
+    ],
 )
 def test_training_aid_values_are_checked(key, value):
-    with pytest.raises(ValueError, match=f"model.{key} must be in"):
+    with pytest.raises(ValueError, match=f"model.{key} must be"):
         make_module(**{key: value})
 
 
@@ -160,3 +166,16 @@ def test_training_aid_values_are_checked(key, value):
 def test_recognition_layers_are_checked(layers):
     with pytest.raises(ValueError, match="model.recognition_layers"):
         make_module(recognition_layers=layers)
+
+
+def test_the_slow_state_penalty_is_the_mean_square_of_the_slow_internal_states_and_trains_them():
+    module, batch = make_module(slow_state_penalty=0.5), tiny_batch()
+    rollout, _, _ = module.losses(batch, record=("VS", "PS"))
+    steps = batch["vision"].shape[1] - 1
+    by_hand = (
+        sum(rollout.internal[k][b, t].pow(2).mean() for k in ("VS", "PS") for b in range(4) for t in range(steps)) / 4
+    )
+    torch.testing.assert_close(PVMDNNModule.slow_state_activity(rollout), by_hand)
+    penalty = PVMDNNModule.slow_state_activity(rollout)
+    penalty.backward()
+    assert module.network.initial_states["PS"].grad.abs().sum() > 0  # it reaches the slow states' causes
