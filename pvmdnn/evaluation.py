@@ -123,6 +123,22 @@ def generation_scores(
     return scores, r
 
 
+def slow_layer_stats(rollout: Rollout, start: int) -> dict[str, dict[str, float]]:
+    """How alive the slow layers are in a rollout of the training primitives, from step ``start`` on.
+
+    For V_S and P_S (recorded in ``rollout``): ``mean_abs_u``, the mean |u| (beyond |u| ≈ 3 the
+    activation 1.7159 tanh(2u/3) is flat, so the layer no longer responds to its inputs), and
+    ``across_primitive_std``, the standard deviation of the activations v across the primitives, averaged
+    over units and steps (0: every primitive is in the same state, which then carries no intention).
+    """
+    out = {}
+    for k in ("VS", "PS"):
+        u = rollout.internal[k][:, start:].flatten(2)  # (B, T', N)
+        v = rollout.activations[k][:, start:].flatten(2)
+        out[k] = {"mean_abs_u": u.abs().mean().item(), "across_primitive_std": v.std(0).mean().item()}
+    return out
+
+
 def coupling_scores(
     network: PVMDNN, codec: SoftmaxCodec, batch: dict[str, Tensor], reset_step: int | None = None
 ) -> dict[str, float]:
@@ -174,24 +190,38 @@ def coupling_scores(
     }
 
 
+def recognition_scores(
+    result: ERSResult, labels: Tensor, target: RecognitionTarget | None, skip: int
+) -> dict[str, float]:
+    """``recognition_acc`` and ``gesture_type_acc`` of a result's recorded activations against ``target``.
+
+    Args:
+        result: ERS or entrainment result recording the target's layers.
+        labels: True primitive label of every step, (B, >= T').
+        target: The reference; ``None`` (or unlabelled steps) gives NaN.
+        skip: Steps left out at the start of every segment (the window W).
+    """
+    labels = labels[:, : result.vision.shape[1]]
+    if target is None or not bool((labels >= 0).all()):
+        return {"recognition_acc": math.nan, "gesture_type_acc": math.nan}
+    pred = nearest_labels(target.reference, result.activations)  # (B, T')
+    return {
+        "recognition_acc": segment_accuracy(pred, labels, skip=skip),
+        "gesture_type_acc": gesture_accuracy(pred, labels, target.gesture_of, skip=skip),
+    }
+
+
 def _condition_scores(
     result: ERSResult, batch: dict[str, Tensor], codec: SoftmaxCodec, target: RecognitionTarget | None, skip: int
 ) -> dict[str, float]:
     steps = result.vision.shape[1]
     length = batch["vision"].shape[1]
     n = min(steps, length - 1)  # entry t predicts frame t+1
-    scores = {
+    return {
         "vision_mse": vision_mse(result.vision[:, :n], batch["vision"][:, 1 : n + 1]),
         "joint_rmse_deg": joint_rmse_deg(codec, result.motor[:, :n], batch["joints"][:, 1 : n + 1]),
+        **recognition_scores(result, batch["labels"], target, skip),
     }
-    labels = batch["labels"][:, :steps]
-    if target is not None and bool((labels >= 0).all()):
-        pred = nearest_labels(target.reference, result.activations)  # (B, T')
-        scores["recognition_acc"] = segment_accuracy(pred, labels, skip=skip)
-        scores["gesture_type_acc"] = gesture_accuracy(pred, labels, target.gesture_of, skip=skip)
-    else:
-        scores["recognition_acc"] = scores["gesture_type_acc"] = math.nan
-    return scores
 
 
 def experiment2_scores(

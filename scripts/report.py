@@ -34,7 +34,10 @@ from pvmdnn.evaluation import (  # noqa: E402
     coupling_scores,
     experiment2_scores,
     generation_scores,
+    recognition_scores,
     recognition_target,
+    recognition_targets,
+    slow_layer_stats,
 )
 from pvmdnn.plotting import ers_figure, frame_grid, joint_figure, plt, representation_pca_figure  # noqa: E402
 
@@ -99,6 +102,17 @@ def write_markdown(path: Path, r: dict, argv: list[str]) -> None:
         f"| proprioceptive: joint RMSE (deg) | {r['coupling']['joint_rmse_deg_proprio_neutral']:.3g} "
         f"| {r['coupling']['joint_rmse_deg_proprio_reset']:.3g} | {r['coupling']['joint_rmse_deg_from_reset']:.3g} |",
         "",
+        "The slow layers during that generation, from the step above on: mean |u| (beyond about 3 the",
+        "activation is flat and the layer stops responding to its inputs) and the spread of the activations",
+        "across the primitives (0: one state for every primitive, carrying no intention):",
+        "",
+        "| layer | mean abs u | std across primitives |",
+        "|---|---|---|",
+        *(
+            f"| {k} | {v['mean_abs_u']:.3g} | {v['across_primitive_std']:.3g} |"
+            for k, v in r.get("slow_layers", {}).items()
+        ),
+        "",
         "PCA of the learned initial states (Fig. 2c); silhouette of the three gesture types in the PC1-PC2 plane:",
         "",
         "| layer | silhouette | explained variance PC1, PC2 |",
@@ -115,9 +129,17 @@ def write_markdown(path: Path, r: dict, argv: list[str]) -> None:
         "",
         f"{ers['test_sequences']} test sequences, W={ers['window']}, {ers['iterations']} iterations, lr {ers['lr']}, "
         f"steps per sequence: {ers['steps'] or 'all'}; ERS + entrainment took {ers['seconds'] / 60:.1f} min.",
+        f"ERS optimises the window initial states of: {ers['layers']}.",
+        "Recognition compares the activations of "
+        + "; ".join(f"{c}: {'+'.join(v)}" for c, v in r["recognition_layers"].items())
+        + " with the training primitives' closed-loop activations (nearest neighbour).",
         "Chance level of recognition: 1/16 = 0.0625 (gesture type: 1/3).",
         "",
         table(e2, cols),
+        "",
+        "Recognition on the slow layers V_S + P_S for every condition:",
+        "",
+        table(r["recognition_slow_layers"], ["recognition_acc", "gesture_type_acc"]),
         "",
         "Cross-modal recall: ERS on vision predicts the joints it never sees "
         f"(joint RMSE {e2['ers_vision']['joint_rmse_deg']:.3g} vs. {e2['entrain_vision']['joint_rmse_deg']:.3g} "
@@ -164,6 +186,7 @@ def main(argv: list[str] | None = None) -> dict:
     gen, rollout = generation_scores(net, codec, train, record=("VS", "PS", "PF"))
     results["experiment1"] = gen
     results["coupling"] = coupling_scores(net, codec, train)
+    results["slow_layers"] = slow_layer_stats(rollout, start=(train["vision"].shape[1] - 1) // 4)
     sel = list(range(0, len(info["names"]), max(1, len(info["names"]) // 4)))[:4]
     joint_figure(train["joints"][sel, 1:], codec.decode(rollout.motor[sel]), [info["names"][i] for i in sel]).savefig(
         out / "fig2b_joints.png", dpi=110
@@ -192,8 +215,10 @@ def main(argv: list[str] | None = None) -> dict:
     # ---------------------------------------------------------------- Experiment 2
     dm.setup("test")
     test = next(iter(dm.test_dataloader()))
-    config = ERSConfig(window=opts.window, iterations=opts.iterations, lr=opts.lr)
-    target = recognition_target(net, train, info["gesture"])
+    # The run's own ERS layers and recognition layers; window, iterations and lr from the command line.
+    config = ERSConfig(window=opts.window, iterations=opts.iterations, lr=opts.lr, layers=model.ers_config.layers)
+    target = recognition_targets(net, train, info["gesture"], model.recognition_layers)
+    slow = recognition_target(net, train, info["gesture"], ("VS", "PS"))
     start = time.perf_counter()
 
     def progress(t: int, total: int, err: torch.Tensor) -> None:
@@ -201,13 +226,18 @@ def main(argv: list[str] | None = None) -> dict:
             print(f"  ERS step {t + 1}/{total}, {time.perf_counter() - start:.0f} s", flush=True)
 
     scores, res = experiment2_scores(
-        net, codec, test, config, target, list(CONDITIONS), opts.steps, progress, record=("PF",)
+        net, codec, test, config, target, list(CONDITIONS), opts.steps, progress, record=("VS", "PS", "PF")
     )
     results["experiment2"] = scores
+    results["recognition_layers"] = {c: list(target[c].reference.layers) for c in CONDITIONS}
+    results["recognition_slow_layers"] = {
+        c: recognition_scores(res[c], test["labels"], slow, config.window) for c in CONDITIONS
+    }
     results["ers"] = {
         "window": config.window,
         "iterations": config.iterations,
         "lr": config.lr,
+        "layers": config.layers if isinstance(config.layers, dict) else list(config.layers),
         "steps": opts.steps,
         "seconds": time.perf_counter() - start,
         "test_sequences": int(test["vision"].shape[0]),

@@ -7,7 +7,14 @@ from conftest import TINY_IMAGE, smooth_sequences, tiny_network
 
 from pvmdnn.codec import SoftmaxCodec
 from pvmdnn.ers import ERSConfig
-from pvmdnn.evaluation import CONDITIONS, coupling_scores, experiment2_scores, generation_scores, recognition_targets
+from pvmdnn.evaluation import (
+    CONDITIONS,
+    coupling_scores,
+    experiment2_scores,
+    generation_scores,
+    recognition_targets,
+    slow_layer_stats,
+)
 
 
 def batch_of(n: int = 3, length: int = 8) -> dict[str, torch.Tensor]:
@@ -74,3 +81,16 @@ def test_each_condition_is_recognised_on_the_layers_named_for_its_modality():
         alone, _ = experiment2_scores(net, codec, test, config, targets[condition], [condition], steps=6)
         assert mixed[condition]["recognition_acc"] == alone[condition]["recognition_acc"], condition
         assert mixed[condition]["gesture_type_acc"] == alone[condition]["gesture_type_acc"], condition
+
+
+def test_slow_layer_stats_see_a_saturated_slow_layer():
+    net, codec, batch = tiny_network().double(), SoftmaxCodec(), batch_of(n=3, length=10)
+    _, rollout = generation_scores(net, codec, batch, record=("VS", "PS"))
+    alive = slow_layer_stats(rollout, start=3)
+    with torch.no_grad():
+        net.k_v2p.fill_(5.0)  # a huge common-mode lateral drive into P_S, as found after training
+        net.proprio.b_s.fill_(50.0)
+    _, rollout = generation_scores(net, codec, batch, record=("VS", "PS"))
+    dead = slow_layer_stats(rollout, start=3)
+    assert dead["PS"]["mean_abs_u"] > 10 * alive["PS"]["mean_abs_u"]
+    assert dead["PS"]["across_primitive_std"] < 0.1 * alive["PS"]["across_primitive_std"]
