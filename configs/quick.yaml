@@ -60,6 +60,9 @@ model:
     teacher_forcing_epochs: 600  # ...falling to 0: pure closed loop, as in the paper, from epoch 600
     ers: {window: 10, iterations: 10, lr: 0.1}   # cheaper than the paper's W=30 / 50 iterations
     test_steps: null                             # every step of the 4 ERS test sequences
+    recognition_layers:          # each modality's conditions are recognised on their pathway (docs/results.md)
+      vision: [VS, PS]           # the slow layers
+      motor: [PF, PM, PS]        # P_S alone settles into one state for every primitive in this run
 data:
   class_path: datamodules.PrimitivesDataModule
   init_args:
