@@ -161,27 +161,31 @@ class PVMDNNModule(L.LightningModule):
         if test_steps is not None and test_steps < 1:
             raise ValueError(f"model.test_steps must be >= 1 or null, got {test_steps}")
         self.test_steps = test_steps
-        for key, w in (("vision_weight", vision_weight), ("motor_weight", motor_weight)):
+        for key, w in (
+            ("vision_weight", vision_weight),
+            ("motor_weight", motor_weight),
+            ("slow_state_penalty", slow_state_penalty),
+        ):
             if not (w >= 0 and w < float("inf")):
                 raise ValueError(f"model.{key} must be a finite number >= 0, got {w}")
-        self.vision_weight, self.motor_weight = float(vision_weight), float(motor_weight)
-        if not 0.0 <= teacher_forcing <= 1.0:
-            raise ValueError(f"model.teacher_forcing must be in [0, 1], got {teacher_forcing}")
+        for key, p in (
+            ("teacher_forcing", teacher_forcing),
+            ("intention_dropout", intention_dropout),
+            ("pathway_reset", pathway_reset),
+            ("fast_reset", fast_reset),
+        ):
+            if not 0.0 <= p <= 1.0:
+                raise ValueError(f"model.{key} must be in [0, 1], got {p}")
         if teacher_forcing_epochs is not None and teacher_forcing_epochs < 1:
             raise ValueError(f"model.teacher_forcing_epochs must be >= 1 or null, got {teacher_forcing_epochs}")
-        self.teacher_forcing, self.teacher_forcing_epochs = float(teacher_forcing), teacher_forcing_epochs
-        if not 0.0 <= intention_dropout <= 1.0:
-            raise ValueError(f"model.intention_dropout must be in [0, 1], got {intention_dropout}")
-        self.intention_dropout = float(intention_dropout)
-        if not 0.0 <= pathway_reset <= 1.0:
-            raise ValueError(f"model.pathway_reset must be in [0, 1], got {pathway_reset}")
-        self.pathway_reset = float(pathway_reset)
-        if not 0.0 <= fast_reset <= 1.0:
-            raise ValueError(f"model.fast_reset must be in [0, 1], got {fast_reset}")
-        self.fast_reset = float(fast_reset)
-        if not (slow_state_penalty >= 0 and slow_state_penalty < float("inf")):
-            raise ValueError(f"model.slow_state_penalty must be a finite number >= 0, got {slow_state_penalty}")
+        self.vision_weight, self.motor_weight = float(vision_weight), float(motor_weight)
         self.slow_state_penalty = float(slow_state_penalty)
+        self.teacher_forcing, self.teacher_forcing_epochs = float(teacher_forcing), teacher_forcing_epochs
+        self.intention_dropout, self.pathway_reset, self.fast_reset = (
+            float(intention_dropout),
+            float(pathway_reset),
+            float(fast_reset),
+        )
         layers = recognition_layers or ["VS", "PS"]
         per_modality = layers if isinstance(layers, dict) else {"vision": layers, "motor": layers}
         for modality, chosen in per_modality.items():
