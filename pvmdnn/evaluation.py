@@ -15,7 +15,7 @@ from torch import Tensor
 
 from pvmdnn.codec import SoftmaxCodec
 from pvmdnn.ers import ErrorRegression, ERSConfig, ERSResult, entrain
-from pvmdnn.network import LAYERS, PROPRIO_LAYERS, PVMDNN, VISUAL_LAYERS, Rollout
+from pvmdnn.network import LAYERS, PROPRIO_LAYERS, PVMDNN, SLOW_LAYERS, VISUAL_LAYERS, Rollout
 from pvmdnn.recognition import Reference, build_reference, gesture_accuracy, nearest_labels, segment_accuracy
 
 #: Experiment 2's four conditions: name -> (kind, modality).
@@ -57,7 +57,7 @@ def recognition_targets(
     network: PVMDNN,
     train_batch: dict[str, Tensor],
     gestures: Sequence[str],
-    layers: Sequence[str] | dict[str, Sequence[str]] = ("VS", "PS"),
+    layers: Sequence[str] | dict[str, Sequence[str]] = SLOW_LAYERS,
 ) -> dict[str, RecognitionTarget]:
     """One :func:`recognition_target` per Experiment 2 condition.
 
@@ -75,7 +75,7 @@ def recognition_targets(
     built: dict[tuple[str, ...], RecognitionTarget] = {}
     out = {}
     for condition, (_, modality) in CONDITIONS.items():
-        chosen = layers.get(modality, ("VS", "PS")) if isinstance(layers, dict) else layers
+        chosen = layers.get(modality, SLOW_LAYERS) if isinstance(layers, dict) else layers
         key = tuple(chosen)
         if key not in built:
             built[key] = recognition_target(network, train_batch, gestures, key)
@@ -132,7 +132,7 @@ def slow_layer_stats(rollout: Rollout, start: int) -> dict[str, dict[str, float]
     over units and steps (0: every primitive is in the same state, which then carries no intention).
     """
     out = {}
-    for k in ("VS", "PS"):
+    for k in SLOW_LAYERS:
         u = rollout.internal[k][:, start:].flatten(2)  # (B, T', N)
         v = rollout.activations[k][:, start:].flatten(2)
         out[k] = {"mean_abs_u": u.abs().mean().item(), "across_primitive_std": v.std(0).mean().item()}
@@ -260,7 +260,7 @@ def experiment2_scores(
     steps = length - 1 if steps is None else min(int(steps), length - 1)
     targets = target if isinstance(target, dict) else {c: target for c in conditions}
     needed = {k for c in conditions if targets.get(c) is not None for k in targets[c].reference.layers}
-    base = tuple(k for k in LAYERS if k in needed) or ("VS", "PS")
+    base = tuple(k for k in LAYERS if k in needed) or SLOW_LAYERS
     record = base + tuple(k for k in record if k not in base)
     results: dict[str, ERSResult] = {}
     ers_conditions = [c for c in conditions if CONDITIONS[c][0] == "ers"]

@@ -22,10 +22,7 @@ from pvmdnn.evaluation import (
     outside_inference_mode,
     recognition_targets,
 )
-from pvmdnn.network import LAYERS, PROPRIO_LAYERS, PVMDNN, Rollout, prediction_errors
-
-FAST_LAYERS = ("VF", "VM", "PF", "PM")  # the layers below each pathway's slow one
-SLOW_LAYERS = ("VS", "PS")
+from pvmdnn.network import FAST_LAYERS, LAYERS, PROPRIO_LAYERS, PVMDNN, SLOW_LAYERS, Rollout, prediction_errors
 
 SIZE_KEYS = ("image_size", "num_joints", "softmax_units", "num_sequences", "visual", "proprio")
 
@@ -186,7 +183,7 @@ class PVMDNNModule(L.LightningModule):
             float(pathway_reset),
             float(fast_reset),
         )
-        layers = recognition_layers or ["VS", "PS"]
+        layers = recognition_layers or list(SLOW_LAYERS)
         per_modality = layers if isinstance(layers, dict) else {"vision": layers, "motor": layers}
         for modality, chosen in per_modality.items():
             if modality not in ("vision", "motor") or not chosen or any(k not in LAYERS for k in chosen):

@@ -43,6 +43,7 @@ VISUAL_LAYERS = ("VF", "VM", "VS")
 PROPRIO_LAYERS = ("PF", "PM", "PS")
 LAYERS = VISUAL_LAYERS + PROPRIO_LAYERS
 SLOW_LAYERS = ("VS", "PS")
+FAST_LAYERS = tuple(k for k in LAYERS if k not in SLOW_LAYERS)  # the layers below each pathway's slow one
 
 Mode = Literal["closed", "open", "vision_external", "motor_external"]
 MODES: tuple[str, ...] = ("closed", "open", "vision_external", "motor_external")

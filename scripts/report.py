@@ -39,6 +39,7 @@ from pvmdnn.evaluation import (  # noqa: E402
     recognition_targets,
     slow_layer_stats,
 )
+from pvmdnn.network import SLOW_LAYERS  # noqa: E402
 from pvmdnn.plotting import ers_figure, frame_grid, joint_figure, plt, representation_pca_figure  # noqa: E402
 
 
@@ -218,7 +219,7 @@ def main(argv: list[str] | None = None) -> dict:
     # The run's own ERS layers and recognition layers; window, iterations and lr from the command line.
     config = ERSConfig(window=opts.window, iterations=opts.iterations, lr=opts.lr, layers=model.ers_config.layers)
     target = recognition_targets(net, train, info["gesture"], model.recognition_layers)
-    slow = recognition_target(net, train, info["gesture"], ("VS", "PS"))
+    slow = recognition_target(net, train, info["gesture"], SLOW_LAYERS)
     start = time.perf_counter()
 
     def progress(t: int, total: int, err: torch.Tensor) -> None:

@@ -6,8 +6,8 @@ import pytest
 import torch
 from conftest import TINY_IMAGE, TINY_PROPRIO, TINY_VISUAL, smooth_sequences
 
-from pvmdnn.lightning_module import FAST_LAYERS, PVMDNNModule
-from pvmdnn.network import LAYERS, PROPRIO_LAYERS, VISUAL_LAYERS, State
+from pvmdnn.lightning_module import PVMDNNModule
+from pvmdnn.network import FAST_LAYERS, LAYERS, PROPRIO_LAYERS, VISUAL_LAYERS, State
 
 
 def make_module(**kwargs) -> PVMDNNModule:
