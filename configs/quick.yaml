@@ -20,14 +20,20 @@ trainer:
   callbacks:
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor   # lr-Adam in TensorBoard
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
-      init_args:                 # last.ckpt every epoch (resume with --ckpt_path last) and the best
+      init_args:                 # the best epoch: best-<epoch>.ckpt (trainer.test after fit scores it)
         monitor: train/loss      # the paper validates on its training primitives: train/loss is that loss
         mode: min
-        save_last: true
         save_top_k: 1
         every_n_epochs: 1
         save_on_train_epoch_end: true
         filename: "best-{epoch}"
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:                 # last.ckpt after every epoch, overwritten (resume with --ckpt_path last)
+        filename: last
+        save_top_k: 1            # with no monitor: keep the newest only
+        every_n_epochs: 1
+        save_on_train_epoch_end: true
+        enable_version_counter: false
     - class_path: callbacks.GenerationCheck      # Experiment 1 on every validation epoch
       init_args: {every_n_epochs: 1}
     - class_path: callbacks.InitialStatePCA      # Fig. 2c: PCA of the learned V_S / P_S initial states

@@ -101,6 +101,13 @@ class PVMDNNModule(L.LightningModule):
             the pathway must regenerate the ongoing primitive from its slow layer, so the slow layer has to
             keep carrying it (instead of settling into one state shared by all primitives) and is worth
             inferring by ERS. A training aid; the paper: 0 (the default).
+        pathway_swap: Probability that a training sequence has one pathway, the visual or the proprioceptive
+            one with equal chance, swapped at a step t_r (drawn as for ``pathway_reset``) for the same pathway
+            of another sequence of the batch: u, v and the fed-back input of that pathway become those of the
+            other sequence's trajectory at t_r, while the targets stay this sequence's. The pathway must then
+            *switch* primitives, following the other pathway through the lateral kernels, which is what ERS on
+            one modality asks of the unobserved pathway when the observed primitive changes. A training aid;
+            the paper: 0 (the default). Not combined with ``pathway_reset`` / ``fast_reset``.
         slow_state_penalty: λ of an activity penalty added to the training loss, λ Σ_t (mean_i (u_i^t)² of V_S +
             mean_i (u_i^t)² of P_S) per sequence: it keeps the slow layers' internal states out of the tanh's
             flat tails, where a layer no longer responds to its inputs (the lateral V_S → P_S drive was found to
@@ -135,6 +142,7 @@ class PVMDNNModule(L.LightningModule):
         intention_dropout: float = 0.0,
         pathway_reset: float = 0.0,
         fast_reset: float = 0.0,
+        pathway_swap: float = 0.0,
         slow_state_penalty: float = 0.0,
     ) -> None:
         super().__init__()
@@ -170,9 +178,15 @@ class PVMDNNModule(L.LightningModule):
             ("intention_dropout", intention_dropout),
             ("pathway_reset", pathway_reset),
             ("fast_reset", fast_reset),
+            ("pathway_swap", pathway_swap),
         ):
             if not 0.0 <= p <= 1.0:
                 raise ValueError(f"model.{key} must be in [0, 1], got {p}")
+        if pathway_swap > 0 and (pathway_reset > 0 or fast_reset > 0):
+            raise ValueError(
+                f"model.pathway_swap ({pathway_swap}) cannot be combined with model.pathway_reset ({pathway_reset}) "
+                f"or model.fast_reset ({fast_reset}): set the others to 0"
+            )
         if teacher_forcing_epochs is not None and teacher_forcing_epochs < 1:
             raise ValueError(f"model.teacher_forcing_epochs must be >= 1 or null, got {teacher_forcing_epochs}")
         self.vision_weight, self.motor_weight = float(vision_weight), float(motor_weight)
@@ -183,6 +197,7 @@ class PVMDNNModule(L.LightningModule):
             float(pathway_reset),
             float(fast_reset),
         )
+        self.pathway_swap = float(pathway_swap)
         layers = recognition_layers or list(SLOW_LAYERS)
         per_modality = layers if isinstance(layers, dict) else {"vision": layers, "motor": layers}
         for modality, chosen in per_modality.items():
@@ -203,6 +218,7 @@ class PVMDNNModule(L.LightningModule):
         intention_dropout: float = 0.0,
         pathway_reset: float = 0.0,
         fast_reset: float = 0.0,
+        pathway_swap: float = 0.0,
     ) -> Rollout:
         """Closed-loop rollout of a batch from its learned initial states (the training pass).
 
@@ -210,7 +226,8 @@ class PVMDNNModule(L.LightningModule):
         returns predictions for frames 1..L-1, (B, L-1, ...). ``teacher_forcing`` is β of
         :meth:`PVMDNN.rollout` (0: pure closed loop); ``intention_dropout`` the probability that a
         sequence starts one pathway from neutral states, ``pathway_reset`` / ``fast_reset`` the
-        probabilities that one pathway / its fast and middle layers are reset mid-sequence (see the class).
+        probabilities that one pathway / its fast and middle layers are reset mid-sequence, and
+        ``pathway_swap`` that one pathway is swapped for another sequence's mid-sequence (see the class).
         """
         self._check_batch(batch)
         u0 = self.network.learned_initial_internal(batch["idxd"])
@@ -225,6 +242,15 @@ class PVMDNNModule(L.LightningModule):
                 fast = self.drop_intentions(u0, fast_reset, return_masks=True, layers=FAST_LAYERS)
                 keep = {k: m * fast[k] for k, m in keep.items()}
             return self.network.rollout_with_reset(u0, steps, vision, motor, t_r, keep, record, teacher_forcing)
+        batch_size = vision.shape[0]
+        if pathway_swap > 0 and steps >= 2 and batch_size >= 2:
+            t_r = int(torch.randint(1, steps, ()))  # one swap step per batch
+            keep = self.drop_intentions(u0, pathway_swap, return_masks=True)
+            shift = int(torch.randint(1, batch_size, ()))  # partner b + shift (mod B): never the sequence itself
+            source = (torch.arange(batch_size, device=vision.device) + shift) % batch_size
+            return self.network.rollout_with_reset(
+                u0, steps, vision, motor, t_r, keep, record, teacher_forcing, source=source
+            )
         return self.network.rollout(u0, steps, "closed", vision, motor, record, teacher_forcing=teacher_forcing)
 
     @staticmethod
@@ -283,6 +309,7 @@ class PVMDNNModule(L.LightningModule):
         pathway_reset: float = 0.0,
         fast_reset: float = 0.0,
         record: tuple[str, ...] = (),
+        pathway_swap: float = 0.0,
     ) -> tuple[Rollout, Tensor, Tensor]:
         """(rollout, mean E_V, mean E_P) of a batch in closed loop (with the training aids, if given)."""
         rollout = self.closed_loop(
@@ -292,6 +319,7 @@ class PVMDNNModule(L.LightningModule):
             intention_dropout=intention_dropout,
             pathway_reset=pathway_reset,
             fast_reset=fast_reset,
+            pathway_swap=pathway_swap,
         )
         e_v, e_p = prediction_errors(rollout, batch["vision"][:, 1:], batch["motor"][:, 1:])
         return rollout, e_v.mean(), e_p.mean()
@@ -319,6 +347,7 @@ class PVMDNNModule(L.LightningModule):
             pathway_reset=self.pathway_reset,
             fast_reset=self.fast_reset,
             record=SLOW_LAYERS if self.slow_state_penalty > 0 else (),
+            pathway_swap=self.pathway_swap,
         )
         self._check_finite("train", E_V=e_v, E_P=e_p)
         loss = self.weighted_loss(e_v, e_p)

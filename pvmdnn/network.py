@@ -448,14 +448,21 @@ class PVMDNN(nn.Module):
         keep: dict[str, Tensor],
         record: tuple[str, ...] | str = (),
         teacher_forcing: float = 0.0,
+        source: Tensor | None = None,
     ) -> Rollout:
-        """A closed-loop rollout in which some layers are reset to the neutral state at ``reset_step``.
+        """A closed-loop rollout in which some layers are reset (or swapped) at ``reset_step``.
 
         Steps 0..t_r-1 (t_r = ``reset_step``) run from ``initial``; then u and v of every layer are
         multiplied by ``keep[layer]`` (B, 1, ...) of 0/1 (0: reset to u = v = 0), and steps t_r..T-1
         continue with the input the closed loop feeds at t_r ((1-β)·prediction of frame t_r + β·frame
         t_r). Gradients flow through both parts. With every ``keep`` 1 it is :meth:`rollout` in
         ``closed`` mode.
+
+        With ``source`` (B,) of sequence indices, a layer whose ``keep`` is 0 takes the state of sequence
+        ``source[b]`` at t_r instead of the neutral one, u_b := u_source[b], v_b := v_source[b]; the
+        modality that pathway predicts (vision for V_S, motor for P_S kept 0) also takes that sequence's
+        fed-back input at t_r, so the swapped pathway carries on another sequence's trajectory and must
+        switch to its own sequence's primitive through the lateral kernels.
 
         Args:
             initial: As in :meth:`rollout`.
@@ -471,12 +478,24 @@ class PVMDNN(nn.Module):
             raise ValueError(f"reset_step must be in [1, {steps - 1}] for {steps} steps, got {reset_step}")
         beta = float(teacher_forcing)
         first = self.rollout(initial, reset_step, "closed", vision, motor, record, teacher_forcing=beta)
-        u = {k: x * keep[k] if k in keep else x for k, x in first.final.u.items()}
-        v = {k: x * keep[k] if k in keep else x for k, x in first.final.v.items()}
+
+        def replaced(x: Tensor, m: Tensor) -> Tensor:
+            other = x[source] if source is not None else torch.zeros_like(x)
+            return x * m + other * (1.0 - m)
+
+        u = {k: replaced(x, keep[k]) if k in keep else x for k, x in first.final.u.items()}
+        v = {k: replaced(x, keep[k]) if k in keep else x for k, x in first.final.v.items()}
         v_in, m_in = first.vision[:, -1], first.motor[:, -1]  # predictions of frame t_r: (B, H, W), (B, D, S)
         if beta > 0:
             v_in = (1.0 - beta) * v_in + beta * vision[:, reset_step]
             m_in = (1.0 - beta) * m_in + beta * motor[:, reset_step]
+        if source is not None:  # a swapped pathway is fed the input of the trajectory it carries on
+            if source.shape != (v_in.shape[0],):
+                raise ValueError(f"source must be (B,) = ({v_in.shape[0]},) sequence indices, got {tuple(source.shape)}")
+            if "VS" in keep:  # keep is per sequence here: (B, 1, ...) -> (B, 1, 1)
+                v_in = replaced(v_in, keep["VS"].reshape(-1, 1, 1).expand(v_in.shape[0], 1, 1))
+            if "PS" in keep:
+                m_in = replaced(m_in, keep["PS"].reshape(-1, 1, 1).expand(m_in.shape[0], 1, 1))
         v_ext = torch.cat([v_in.unsqueeze(1), vision[:, reset_step + 1 : steps]], 1)  # (B, T - t_r, H, W)
         m_ext = torch.cat([m_in.unsqueeze(1), motor[:, reset_step + 1 : steps]], 1)  # (B, T - t_r, D, S)
         second = self.rollout(State(u, v), steps - reset_step, "closed", v_ext, m_ext, record, teacher_forcing=beta)

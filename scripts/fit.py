@@ -14,8 +14,8 @@ def main(args: list[str] | None = None) -> PVMDNNCLI:
     cli = PVMDNNCLI(args=args)
     cli.trainer.fit(cli.model, datamodule=cli.datamodule, ckpt_path=cli.config.get("ckpt_path"))
     if cli.config.get("test_after_fit") and cli.datamodule.test_path is not None:
-        best = cli.trainer.checkpoint_callback is not None and cli.trainer.checkpoint_callback.best_model_path
-        cli.trainer.test(cli.model, datamodule=cli.datamodule, ckpt_path="best" if best else None)
+        best = cli.trainer.checkpoint_callback.best_model_path if cli.trainer.checkpoint_callback else ""
+        cli.trainer.test(cli.model, datamodule=cli.datamodule, ckpt_path=best or None)  # the first ModelCheckpoint
     return cli
 
 

@@ -74,6 +74,21 @@ def test_checkpoints_reload_to_identical_outputs(tiny_run):
     assert torch.equal(a.vision, b.vision) and torch.equal(a.motor, b.motor)
 
 
+def test_last_checkpoint_is_the_final_epoch_and_best_the_lowest_loss(tiny_run):
+    cli, _ = tiny_run
+    ckpt_dir = Path(cli.trainer.logger.log_dir) / "checkpoints"
+    assert sorted(p.name for p in ckpt_dir.iterdir() if not p.name.startswith("best-")) == ["last.ckpt"]
+    last = torch.load(ckpt_dir / "last.ckpt", map_location="cpu", weights_only=False)
+    assert last["epoch"] == 39  # 0-based: saved after the final epoch, whether or not its loss was the best
+    (best_path,) = ckpt_dir.glob("best-*.ckpt")
+    best_epoch = int(best_path.stem.removeprefix("best-epoch="))
+    # train/loss is logged per step; the checkpoint monitors its value at each epoch's end (the last step)
+    loss = [e.value for e in events(Path(cli.trainer.logger.log_dir)).Scalars("train/loss")]
+    per_epoch = len(loss) // 40
+    epoch_end_loss = [loss[(i + 1) * per_epoch - 1] for i in range(40)]
+    assert best_epoch == min(range(40), key=epoch_end_loss.__getitem__), (best_epoch, epoch_end_loss)
+
+
 def test_saved_config_is_reusable(tiny_run):
     cli, tmp = tiny_run
     saved = Path(cli.trainer.logger.log_dir) / "config.yaml"

@@ -140,6 +140,78 @@ def test_pathway_reset_trains_through_both_parts_as_the_reference_does():
         torch.testing.assert_close(grads["fast"][n], g, rtol=1e-7, atol=1e-9, msg=n)
 
 
+def test_a_full_swap_at_t_r_continues_the_source_sequence_exactly():
+    # Both pathways of every sequence swapped for sequence source[b]'s: from t_r on, b's rollout is source[b]'s.
+    module, batch = make_module(), tiny_batch(n=4)
+    net, steps, t_r = module.network, batch["vision"].shape[1] - 1, 3
+    u0 = net.learned_initial_internal(batch["idxd"])
+    source = torch.tensor([2, 3, 1, 0])
+    keep = {k: torch.zeros(4, *([1] * (x.dim() - 1))) for k, x in u0.items()}
+    out = net.rollout_with_reset(u0, steps, batch["vision"], batch["motor"], t_r, keep, "all", source=source)
+    plain = net.rollout(u0, steps, "closed", batch["vision"], batch["motor"], "all")
+    torch.testing.assert_close(out.vision[:, :t_r], plain.vision[:, :t_r])
+    torch.testing.assert_close(out.vision[:, t_r:], plain.vision[source, t_r:])
+    torch.testing.assert_close(out.motor_log[:, t_r:], plain.motor_log[source, t_r:])
+    for k in LAYERS:
+        torch.testing.assert_close(out.activations[k][:, t_r:], plain.activations[k][source, t_r:])
+    # swapping with itself changes nothing
+    same = net.rollout_with_reset(u0, steps, batch["vision"], batch["motor"], t_r, keep, source=torch.arange(4))
+    torch.testing.assert_close(same.vision, plain.vision)
+    torch.testing.assert_close(same.motor_log, plain.motor_log)
+
+
+def test_a_pathway_swap_moves_one_pathway_to_another_sequence_and_the_other_pathway_must_pull_it_back():
+    module, batch = make_module(), tiny_batch(n=4, length=9)
+    net, steps, t_r = module.network, batch["vision"].shape[1] - 1, 3
+    u0 = net.learned_initial_internal(batch["idxd"])
+    source = torch.tensor([1, 2, 3, 0])
+    ones = {k: torch.ones(4, *([1] * (x.dim() - 1))) for k, x in u0.items()}
+    keep = {k: m * 0 if k in PROPRIO_LAYERS else m for k, m in ones.items()}  # swap the P pathway only
+    out = net.rollout_with_reset(u0, steps, batch["vision"], batch["motor"], t_r, keep, "all", source=source)
+    plain = net.rollout(u0, steps, "closed", batch["vision"], batch["motor"], "all")
+    # the first step after the swap: P_F reads only its own pathway and P_M, so it is the source's exactly
+    # (its lateral input from V_S arrives one layer up, at P_S); V_F, far from P_S, still is this sequence's
+    torch.testing.assert_close(out.activations["PF"][:, t_r], plain.activations["PF"][source, t_r])
+    torch.testing.assert_close(out.activations["VF"][:, t_r], plain.activations["VF"][:, t_r])
+    # P_S then mixes the source's own state with this sequence's V_S: neither sequence's P_S
+    assert not torch.allclose(out.activations["PS"][:, t_r], plain.activations["PS"][source, t_r])
+    assert not torch.allclose(out.activations["PS"][:, t_r], plain.activations["PS"][:, t_r])
+
+
+def test_pathway_swap_trains_through_both_parts_as_the_reference_does():
+    batch = tiny_batch()
+    grads = {}
+    for impl in ("reference", "fast"):
+        module = make_module(impl=impl, pathway_swap=1.0).double()
+        b = {k: x.double() if x.is_floating_point() else x for k, x in batch.items()}
+        torch.manual_seed(5)
+        _, e_v, e_p = module.losses(b, teacher_forcing=0.3, pathway_swap=1.0)
+        (e_v + e_p).backward()
+        grads[impl] = {n: p.grad.clone() for n, p in module.named_parameters() if p.grad is not None}
+    assert grads["fast"].keys() == grads["reference"].keys()
+    for n, g in grads["reference"].items():
+        torch.testing.assert_close(grads["fast"][n], g, rtol=1e-7, atol=1e-9, msg=n)
+
+
+def test_pathway_swap_changes_the_training_loss_only_after_the_swap():
+    module, batch = make_module(pathway_swap=1.0), tiny_batch(n=4)
+    torch.manual_seed(0)
+    r = module.closed_loop(batch, pathway_swap=1.0)
+    torch.manual_seed(0)
+    t_r = int(torch.randint(1, batch["vision"].shape[1] - 1, ()))
+    plain = module.closed_loop(batch)
+    torch.testing.assert_close(r.vision[:, :t_r], plain.vision[:, :t_r])
+    torch.testing.assert_close(r.motor[:, :t_r], plain.motor[:, :t_r])
+    changed = (r.motor[:, t_r:] - plain.motor[:, t_r:]).abs().flatten(1).amax(1) > 1e-6
+    changed |= (r.vision[:, t_r:] - plain.vision[:, t_r:]).abs().flatten(1).amax(1) > 1e-6
+    assert bool(changed.all())  # p = 1: every sequence has one pathway swapped for a different sequence's
+
+
+def test_pathway_swap_is_not_combined_with_resets():
+    with pytest.raises(ValueError, match="model.pathway_swap .* cannot be combined"):
+        make_module(pathway_swap=0.2, pathway_reset=0.2)
+
+
 def test_rollout_with_reset_checks_the_reset_step():
     module, batch = make_module(), tiny_batch()
     u0 = module.network.learned_initial_internal(batch["idxd"])
@@ -154,6 +226,7 @@ def test_rollout_with_reset_checks_the_reset_step():
         ("teacher_forcing", -0.1),
         ("pathway_reset", 2.0),
         ("fast_reset", -1.0),
+        ("pathway_swap", 1.5),
         ("slow_state_penalty", -1.0),
     ],
 )
