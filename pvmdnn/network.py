@@ -476,6 +476,8 @@ class PVMDNN(nn.Module):
         """
         if not 1 <= reset_step < steps:
             raise ValueError(f"reset_step must be in [1, {steps - 1}] for {steps} steps, got {reset_step}")
+        if source is not None and source.shape != (vision.shape[0],):
+            raise ValueError(f"source must be (B,) = ({vision.shape[0]},) sequence indices, got {tuple(source.shape)}")
         beta = float(teacher_forcing)
         first = self.rollout(initial, reset_step, "closed", vision, motor, record, teacher_forcing=beta)
 
@@ -490,8 +492,6 @@ class PVMDNN(nn.Module):
             v_in = (1.0 - beta) * v_in + beta * vision[:, reset_step]
             m_in = (1.0 - beta) * m_in + beta * motor[:, reset_step]
         if source is not None:  # a swapped pathway is fed the input of the trajectory it carries on
-            if source.shape != (v_in.shape[0],):
-                raise ValueError(f"source must be (B,) = ({v_in.shape[0]},) sequence indices, got {tuple(source.shape)}")
             if "VS" in keep:  # keep is per sequence here: (B, 1, ...) -> (B, 1, 1)
                 v_in = replaced(v_in, keep["VS"].reshape(-1, 1, 1).expand(v_in.shape[0], 1, 1))
             if "PS" in keep:
