@@ -154,6 +154,11 @@ def coupling_scores(
       *mid-sequence*, after step t_r - 1 (:meth:`PVMDNN.rollout_with_reset`), scored on the steps from
       t_r on: it must recover the ongoing primitive from the other pathway, as ERS on one modality must
       when the observed primitive changes;
+    - ``vision_mse_visual_swap`` / ``joint_rmse_deg_proprio_swap``: that pathway instead takes, at t_r, the
+      state (and fed-back input) of the same pathway of the next primitive of the batch (b + 1 mod B,
+      ``source`` of :meth:`PVMDNN.rollout_with_reset`), scored from t_r on against this sequence's
+      targets: it must *switch* to the other pathway's primitive, as the unobserved pathway must when the
+      observed primitive changes in ERS (batches of one sequence skip these keys);
     - ``vision_mse_from_reset`` / ``joint_rmse_deg_from_reset``: plain generation on those steps, for
       comparison.
 
@@ -173,13 +178,24 @@ def coupling_scores(
             u = {k: torch.zeros_like(x) if k in neutral else x for k, x in u0.items()}
             return network.imagine(u, vision[:, 0], motor[:, 0], steps)
 
-        def reset(neutral: tuple[str, ...]) -> Rollout:
-            return network.rollout_with_reset(u0, steps, vision, motor, t_r, {k: 0.0 for k in neutral})
+        def reset(neutral: tuple[str, ...], source: Tensor | None = None) -> Rollout:
+            keep = {k: x.new_zeros(x.shape[0], *([1] * (x.dim() - 1))) for k, x in u0.items() if k in neutral}
+            return network.rollout_with_reset(u0, steps, vision, motor, t_r, keep, source=source)
 
         visual_neutral, proprio_neutral = generate(VISUAL_LAYERS), generate(PROPRIO_LAYERS)
         visual_reset, proprio_reset, plain = reset(VISUAL_LAYERS), reset(PROPRIO_LAYERS), generate(())
+        batch_size = vision.shape[0]
+        if batch_size > 1:
+            source = (torch.arange(batch_size, device=vision.device) + 1) % batch_size
+            visual_swap, proprio_swap = reset(VISUAL_LAYERS, source), reset(PROPRIO_LAYERS, source)
     after = slice(t_r, None)  # entries t_r.. predict frames t_r+1..
-    return {
+    swap = {}
+    if batch_size > 1:
+        swap = {
+            "vision_mse_visual_swap": vision_mse(visual_swap.vision[:, after], vision[:, t_r + 1 :]),
+            "joint_rmse_deg_proprio_swap": joint_rmse_deg(codec, proprio_swap.motor[:, after], joints[:, t_r + 1 :]),
+        }
+    return swap | {
         "vision_mse_visual_neutral": vision_mse(visual_neutral.vision, vision[:, 1:]),
         "joint_rmse_deg_proprio_neutral": joint_rmse_deg(codec, proprio_neutral.motor, joints[:, 1:]),
         "reset_step": float(t_r),

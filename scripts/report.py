@@ -93,15 +93,18 @@ def write_markdown(path: Path, r: dict, argv: list[str]) -> None:
         "intention: it can only learn which primitive it is from the other pathway, through the lateral",
         "V_S / P_S kernels, as in cross-modal recall. *At t = 0*: the pathway starts neutral, scored over",
         f"the whole sequence. *At t = {int(r['coupling']['reset_step'])}*: the pathway is reset mid-sequence"
-        " and must recover the ongoing primitive, scored from the reset on (plain generation on the same"
-        " steps beside it).",
+        " and must recover the ongoing primitive, or swapped for the same pathway of another primitive and"
+        " must switch back, scored from then on (plain generation on the same steps beside them).",
         "",
-        "| pathway made neutral | at t = 0 | reset mid-sequence | plain generation, same steps |",
-        "|---|---|---|---|",
+        "| pathway made neutral | at t = 0 | reset mid-sequence | swapped mid-sequence | plain generation, same steps"
+        " |",
+        "|---|---|---|---|---|",
         f"| visual: vision MSE | {r['coupling']['vision_mse_visual_neutral']:.4g} "
-        f"| {r['coupling']['vision_mse_visual_reset']:.4g} | {r['coupling']['vision_mse_from_reset']:.4g} |",
+        f"| {r['coupling']['vision_mse_visual_reset']:.4g} | {r['coupling']['vision_mse_visual_swap']:.4g} "
+        f"| {r['coupling']['vision_mse_from_reset']:.4g} |",
         f"| proprioceptive: joint RMSE (deg) | {r['coupling']['joint_rmse_deg_proprio_neutral']:.3g} "
-        f"| {r['coupling']['joint_rmse_deg_proprio_reset']:.3g} | {r['coupling']['joint_rmse_deg_from_reset']:.3g} |",
+        f"| {r['coupling']['joint_rmse_deg_proprio_reset']:.3g} | {r['coupling']['joint_rmse_deg_proprio_swap']:.3g} "
+        f"| {r['coupling']['joint_rmse_deg_from_reset']:.3g} |",
         "",
         "The slow layers during that generation, from the step above on: mean |u| (beyond about 3 the",
         "activation is flat and the layer stops responding to its inputs) and the spread of the activations",

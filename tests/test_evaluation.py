@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 from conftest import TINY_IMAGE, smooth_sequences, tiny_network
 
@@ -63,6 +64,21 @@ def test_a_pathway_reset_mid_sequence_is_scored_from_the_reset_on():
         moved = coupling_scores(net, codec, batch, reset_step=3)
     assert moved["joint_rmse_deg_proprio_reset"] == cut["joint_rmse_deg_proprio_reset"]  # P never hears V
     assert moved["vision_mse_from_reset"] != cut["vision_mse_from_reset"]
+
+
+def test_a_swapped_pathway_that_cannot_hear_the_other_carries_on_the_source_primitive():
+    net, codec, batch = tiny_network().double(), SoftmaxCodec(), batch_of(n=3, length=9)
+    with torch.no_grad():
+        net.k_v2p.zero_()  # P_S no longer hears V_S: a swapped P pathway keeps generating its source's joints
+        scores = coupling_scores(net, codec, batch, reset_step=3)
+        plain = net.imagine(net.learned_initial_internal(batch["idxd"]), batch["vision"][:, 0], batch["motor"][:, 0], 8)
+    source = torch.tensor([1, 2, 0])  # b + 1 mod B
+    by_hand = (codec.decode(plain.motor[source, 3:]) - batch["joints"][:, 4:]).pow(2).mean().sqrt().item()
+    assert scores["joint_rmse_deg_proprio_swap"] == pytest.approx(by_hand, rel=1e-6)
+    assert scores["joint_rmse_deg_proprio_swap"] != pytest.approx(scores["joint_rmse_deg_from_reset"])
+    assert scores["vision_mse_visual_swap"] != pytest.approx(scores["vision_mse_from_reset"])  # V still hears P
+    one = coupling_scores(net, codec, {k: x[:1] for k, x in batch.items()}, reset_step=3)
+    assert "joint_rmse_deg_proprio_swap" not in one  # no other sequence to swap with
 
 
 def test_each_condition_is_recognised_on_the_layers_named_for_its_modality():
