@@ -31,9 +31,26 @@ def test_ddp_overlay_sets_the_distributed_keys():
 
 
 def is_overlay(path) -> bool:
-    """Overlays (no model or data of their own) go after a full config, e.g. configs/ddp.yaml."""
-    text = path.read_text()
-    return "\nmodel:" not in text and "\ndata:" not in text
+    """Overlays go after a full config (configs/ddp.yaml, configs/recall.yaml); they say so on line 1."""
+    return path.read_text().startswith("# Overlay")
+
+
+def test_the_recall_overlay_keeps_quick_yaml_and_adds_its_aids():
+    quick = ParseOnlyCLI(args=["--config", str(ROOT / "configs" / "quick.yaml")]).config
+    cli = ParseOnlyCLI(
+        args=["--config", str(ROOT / "configs" / "quick.yaml"), "--config", str(ROOT / "configs" / "recall.yaml")]
+    )
+    model, base = cli.config.model.init_args, quick.model.init_args
+    assert model.pathway_swap == 0.25 and model.slow_state_penalty == 0.01
+    assert {k: list(v) for k, v in model.ers.layers.items()} == {
+        "vision": ["VF", "VM", "VS"],
+        "motor": ["PF", "PM", "PS"],
+    }
+    assert model.ers.window == base.ers.window == 10
+    for key in ("motor_weight", "intention_dropout", "teacher_forcing", "recognition_layers", "optimizer"):
+        assert model[key] == base[key], key
+    assert cli.config.trainer.max_epochs == quick.trainer.max_epochs
+    assert cli.config.trainer.logger.init_args.name == "recall"
 
 
 @pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.name)
