@@ -206,6 +206,50 @@ def coupling_scores(
     }
 
 
+def swap_recovery(
+    network: PVMDNN,
+    codec: SoftmaxCodec,
+    batch: dict[str, Tensor],
+    swap_step: int,
+    at: Sequence[int],
+) -> dict[str, dict]:
+    """Which layers follow whom after one pathway is swapped for another primitive's mid-sequence.
+
+    For each pathway ("V", "P"), closed-loop generation of the training primitives in which that
+    pathway takes, after step t_r - 1 (t_r = ``swap_step``), the state and fed-back input of the same
+    pathway of primitive b + 1 mod B (:meth:`PVMDNN.rollout_with_reset` with ``source``). For every layer
+    and every step t in ``at``: the mean squared distance of its activations v^t to those of plain
+    generation of *this* primitive (``own``) and of the swap's source (``source``). A layer that has
+    switched back has ``own`` near 0; one that carries on the source's primitive has ``source`` near 0.
+    ``joint_rmse_deg`` is the joint error against this primitive at those steps.
+
+    Returns:
+        pathway -> {"own": layer -> [distance per step], "source": ..., "joint_rmse_deg": [...], "steps": at}.
+    """
+    vision, motor, joints = batch["vision"], batch["motor"], batch["joints"]
+    steps, batch_size = vision.shape[1] - 1, vision.shape[0]
+    if batch_size < 2:
+        raise ValueError(f"swap_recovery needs at least 2 sequences to swap between, got {batch_size}")
+    if not all(swap_step - 1 <= t < steps for t in at):
+        raise ValueError(f"swap_recovery: every step in at={list(at)} must be in [{swap_step - 1}, {steps - 1}]")
+    source = (torch.arange(batch_size, device=vision.device) + 1) % batch_size
+    out = {}
+    with torch.no_grad():
+        u0 = network.learned_initial_internal(batch["idxd"])
+        plain = network.rollout(u0, steps, "closed", vision, motor, "all")
+        for name, layers in (("V", VISUAL_LAYERS), ("P", PROPRIO_LAYERS)):
+            keep = {k: x.new_zeros(batch_size, *([1] * (x.dim() - 1))) for k, x in u0.items() if k in layers}
+            swapped = network.rollout_with_reset(u0, steps, vision, motor, swap_step, keep, "all", source=source)
+            own, src = {}, {}
+            for k in LAYERS:
+                a, p = swapped.activations[k].flatten(2), plain.activations[k].flatten(2)  # (B, T, N)
+                own[k] = [float((a[:, t] - p[:, t]).pow(2).mean()) for t in at]
+                src[k] = [float((a[:, t] - p[source, t]).pow(2).mean()) for t in at]
+            err = (codec.decode(swapped.motor) - joints[:, 1:]).pow(2).mean((0, 2)).sqrt()  # (T,)
+            out[name] = {"own": own, "source": src, "joint_rmse_deg": [float(err[t]) for t in at], "steps": list(at)}
+    return out
+
+
 def recognition_scores(
     result: ERSResult, labels: Tensor, target: RecognitionTarget | None, skip: int
 ) -> dict[str, float]:

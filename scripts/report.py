@@ -38,6 +38,7 @@ from pvmdnn.evaluation import (  # noqa: E402
     recognition_target,
     recognition_targets,
     slow_layer_stats,
+    swap_recovery,
 )
 from pvmdnn.network import SLOW_LAYERS  # noqa: E402
 from pvmdnn.plotting import ers_figure, frame_grid, joint_figure, plt, representation_pca_figure  # noqa: E402
@@ -58,6 +59,28 @@ def table(rows: dict[str, dict[str, float]], columns: list[str]) -> str:
     for name, values in rows.items():
         out.append(f"| {name} | " + " | ".join(f"{values.get(c, float('nan')):.4g}" for c in columns) + " |")
     return "\n".join(out)
+
+
+def swap_table(rec: dict) -> list[str]:
+    """Markdown rows of :func:`swap_recovery`: per swapped pathway, own / source distance of each layer."""
+    lines = []
+    for name, title in (("P", "proprioceptive"), ("V", "visual")):
+        if name not in rec:
+            continue
+        r = rec[name]
+        lines += [
+            f"The {title} pathway swapped at t = {r['steps'][1] if len(r['steps']) > 1 else '?'}:",
+            "",
+            "| layer | " + " | ".join(f"t = {t}" for t in r["steps"]) + " |",
+            "|---" * (len(r["steps"]) + 1) + "|",
+            *(
+                f"| {k} | " + " | ".join(f"{a:.3f} / {b:.3f}" for a, b in zip(r["own"][k], r["source"][k])) + " |"
+                for k in r["own"]
+            ),
+            "| joint RMSE (deg) | " + " | ".join(f"{e:.1f}" for e in r["joint_rmse_deg"]) + " |",
+            "",
+        ]
+    return lines
 
 
 def write_markdown(path: Path, r: dict, argv: list[str]) -> None:
@@ -117,6 +140,11 @@ def write_markdown(path: Path, r: dict, argv: list[str]) -> None:
             for k, v in r.get("slow_layers", {}).items()
         ),
         "",
+        "After a swap, which layers come back to this primitive and which carry on the source's: the mean squared",
+        "distance of each layer's activations to plain generation of this primitive / of the swap's source",
+        "(`swap_recovery`; 0 / x: back to its own primitive, x / 0: still the source's):",
+        "",
+        *swap_table(r.get("swap_recovery", {})),
         "PCA of the learned initial states (Fig. 2c); silhouette of the three gesture types in the PC1-PC2 plane:",
         "",
         "| layer | silhouette | explained variance PC1, PC2 |",
@@ -191,6 +219,9 @@ def main(argv: list[str] | None = None) -> dict:
     results["experiment1"] = gen
     results["coupling"] = coupling_scores(net, codec, train)
     results["slow_layers"] = slow_layer_stats(rollout, start=(train["vision"].shape[1] - 1) // 4)
+    t_r, last = int(results["coupling"]["reset_step"]), train["vision"].shape[1] - 2
+    at = sorted({t for t in (t_r - 1, t_r, t_r + 2, t_r + 5, t_r + 10, t_r + 20, t_r + 40, last) if t <= last})
+    results["swap_recovery"] = swap_recovery(net, codec, train, swap_step=t_r, at=at)
     sel = list(range(0, len(info["names"]), max(1, len(info["names"]) // 4)))[:4]
     joint_figure(train["joints"][sel, 1:], codec.decode(rollout.motor[sel]), [info["names"][i] for i in sel]).savefig(
         out / "fig2b_joints.png", dpi=110

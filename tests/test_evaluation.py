@@ -15,7 +15,9 @@ from pvmdnn.evaluation import (
     generation_scores,
     recognition_targets,
     slow_layer_stats,
+    swap_recovery,
 )
+from pvmdnn.network import LAYERS, PROPRIO_LAYERS, VISUAL_LAYERS
 
 
 def batch_of(n: int = 3, length: int = 8) -> dict[str, torch.Tensor]:
@@ -79,6 +81,28 @@ def test_a_swapped_pathway_that_cannot_hear_the_other_carries_on_the_source_prim
     assert scores["vision_mse_visual_swap"] != pytest.approx(scores["vision_mse_from_reset"])  # V still hears P
     one = coupling_scores(net, codec, {k: x[:1] for k, x in batch.items()}, reset_step=3)
     assert "joint_rmse_deg_proprio_swap" not in one  # no other sequence to swap with
+
+
+def test_swap_recovery_tells_a_pathway_that_hears_the_other_from_one_that_does_not():
+    net, codec, batch = tiny_network().double(), SoftmaxCodec(), batch_of(n=3, length=9)
+    at = [2, 3, 5, 7]
+    r = swap_recovery(net, codec, batch, swap_step=3, at=at)
+    for name, layers, others in (("V", VISUAL_LAYERS, PROPRIO_LAYERS), ("P", PROPRIO_LAYERS, VISUAL_LAYERS)):
+        for k in LAYERS:  # before the swap (t = 2) everything is this primitive's own
+            assert r[name]["own"][k][0] == 0.0
+        # the first swapped step of the fast layer is the source's (no lateral input reaches it yet)
+        assert r[name]["source"][layers[0]][1] == pytest.approx(0.0, abs=1e-20)
+        for k in layers:
+            assert r[name]["own"][k][1] > 0
+        assert r[name]["own"][others[0]][1] == pytest.approx(0.0, abs=1e-20)  # the far end has not heard yet
+    with torch.no_grad():
+        net.k_v2p.zero_()  # cut V_S -> P_S: a swapped P pathway can never come back
+        cut = swap_recovery(net, codec, batch, swap_step=3, at=at)
+    for k in PROPRIO_LAYERS:
+        assert all(d == pytest.approx(0.0, abs=1e-20) for d in cut["P"]["source"][k][1:])  # from the swap on
+    assert len(cut["P"]["joint_rmse_deg"]) == len(at)
+    with pytest.raises(ValueError, match="at least 2 sequences"):
+        swap_recovery(net, codec, {k: x[:1] for k, x in batch.items()}, swap_step=3, at=at)
 
 
 def test_each_condition_is_recognised_on_the_layers_named_for_its_modality():

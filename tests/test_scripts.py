@@ -87,6 +87,10 @@ def test_report_script_writes_results_and_figures(run_dir, tmp_path):
     assert {"vision_mse_visual_neutral", "joint_rmse_deg_proprio_neutral", "joint_rmse_deg_proprio_reset"} <= set(
         results["coupling"]
     )
+    assert "joint_rmse_deg_proprio_swap" in results["coupling"]
+    swap = results["swap_recovery"]
+    assert set(swap) == {"V", "P"} and len(swap["P"]["own"]["PF"]) == len(swap["P"]["steps"])
     md = (tmp_path / "results.md").read_text()
+    assert "The proprioceptive pathway swapped at t =" in md
     for fig in ("fig2b_joints.png", "fig2c_pca_VS.png", "fig3_ers_vision.png", "fig4_ers_vision.png"):
         assert fig in md and (tmp_path / fig).is_file()
