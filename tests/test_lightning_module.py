@@ -48,15 +48,19 @@ def test_a_fast_reset_mask_spares_the_slow_layers():
     assert not (reset_v & reset_p).any() and 40 < int(reset_v.sum()) < 80 and 40 < int(reset_p.sum()) < 80
 
 
-def test_fast_reset_changes_the_training_loss_only_after_the_reset():
-    module, batch = make_module(fast_reset=1.0), tiny_batch(n=8)
+@pytest.mark.parametrize("aid", ["fast_reset", "pathway_swap"])
+def test_a_fast_reset_or_a_swap_changes_the_training_pass_only_from_its_step_on(aid):
+    module, batch = make_module(**{aid: 1.0}), tiny_batch(n=8)
     torch.manual_seed(0)
-    r = module.closed_loop(batch, fast_reset=1.0)
+    r = module.closed_loop(batch, **{aid: 1.0})
     torch.manual_seed(0)
     t_r = int(torch.randint(1, batch["vision"].shape[1] - 1, ()))
     plain = module.closed_loop(batch)
     torch.testing.assert_close(r.vision[:, :t_r], plain.vision[:, :t_r])
-    assert not torch.allclose(r.vision[:, t_r:], plain.vision[:, t_r:])
+    torch.testing.assert_close(r.motor[:, :t_r], plain.motor[:, :t_r])
+    changed = (r.motor[:, t_r:] - plain.motor[:, t_r:]).abs().flatten(1).amax(1) > 1e-6
+    changed |= (r.vision[:, t_r:] - plain.vision[:, t_r:]).abs().flatten(1).amax(1) > 1e-6
+    assert bool(changed.all())  # p = 1: every sequence has one pathway reset, or swapped for another sequence's
 
 
 def test_intention_dropout_changes_the_training_loss_only():
@@ -124,14 +128,15 @@ def test_rollout_with_reset_restarts_exactly_the_masked_pathway_from_neutral_at_
     assert 8 < int(close["P"].sum()) < 32  # about half each
 
 
-def test_pathway_reset_trains_through_both_parts_as_the_reference_does():
+@pytest.mark.parametrize("aid", ["pathway_reset", "pathway_swap"])
+def test_a_mid_sequence_reset_or_swap_trains_through_both_parts_as_the_reference_does(aid):
     batch = tiny_batch()
     grads = {}
     for impl in ("reference", "fast"):
-        module = make_module(impl=impl, pathway_reset=1.0).double()
+        module = make_module(impl=impl, **{aid: 1.0}).double()
         b = {k: x.double() if x.is_floating_point() else x for k, x in batch.items()}
         torch.manual_seed(5)
-        _, e_v, e_p = module.losses(b, teacher_forcing=0.3, pathway_reset=1.0)
+        _, e_v, e_p = module.losses(b, teacher_forcing=0.3, **{aid: 1.0})
         (e_v + e_p).backward()
         grads[impl] = {n: p.grad.clone() for n, p in module.named_parameters() if p.grad is not None}
     assert grads["fast"].keys() == grads["reference"].keys()
@@ -176,35 +181,6 @@ def test_a_pathway_swap_moves_one_pathway_to_another_sequence_and_the_other_path
     # P_S then mixes the source's own state with this sequence's V_S: neither sequence's P_S
     assert not torch.allclose(out.activations["PS"][:, t_r], plain.activations["PS"][source, t_r])
     assert not torch.allclose(out.activations["PS"][:, t_r], plain.activations["PS"][:, t_r])
-
-
-def test_pathway_swap_trains_through_both_parts_as_the_reference_does():
-    batch = tiny_batch()
-    grads = {}
-    for impl in ("reference", "fast"):
-        module = make_module(impl=impl, pathway_swap=1.0).double()
-        b = {k: x.double() if x.is_floating_point() else x for k, x in batch.items()}
-        torch.manual_seed(5)
-        _, e_v, e_p = module.losses(b, teacher_forcing=0.3, pathway_swap=1.0)
-        (e_v + e_p).backward()
-        grads[impl] = {n: p.grad.clone() for n, p in module.named_parameters() if p.grad is not None}
-    assert grads["fast"].keys() == grads["reference"].keys()
-    for n, g in grads["reference"].items():
-        torch.testing.assert_close(grads["fast"][n], g, rtol=1e-7, atol=1e-9, msg=n)
-
-
-def test_pathway_swap_changes_the_training_loss_only_after_the_swap():
-    module, batch = make_module(pathway_swap=1.0), tiny_batch(n=4)
-    torch.manual_seed(0)
-    r = module.closed_loop(batch, pathway_swap=1.0)
-    torch.manual_seed(0)
-    t_r = int(torch.randint(1, batch["vision"].shape[1] - 1, ()))
-    plain = module.closed_loop(batch)
-    torch.testing.assert_close(r.vision[:, :t_r], plain.vision[:, :t_r])
-    torch.testing.assert_close(r.motor[:, :t_r], plain.motor[:, :t_r])
-    changed = (r.motor[:, t_r:] - plain.motor[:, t_r:]).abs().flatten(1).amax(1) > 1e-6
-    changed |= (r.vision[:, t_r:] - plain.vision[:, t_r:]).abs().flatten(1).amax(1) > 1e-6
-    assert bool(changed.all())  # p = 1: every sequence has one pathway swapped for a different sequence's
 
 
 def test_pathway_swap_is_not_combined_with_resets():
