@@ -113,6 +113,11 @@ class PVMDNNModule(L.LightningModule):
             flat tails, where a layer no longer responds to its inputs (the lateral V_S → P_S drive was found to
             push P_S to |u| ≈ 50, one saturated state for every primitive, which neither the lateral kernels nor
             ERS can move). Logged as ``train/slow_state_penalty``. The paper: 0 (the default).
+        lr_scales: Learning-rate multipliers of single parameters, by name (e.g. ``{network.k_v2p: 0.027}``):
+            they get their own optimizer parameter group at ``scale`` × the optimizer's lr (a schedule scales
+            every group alike). With Adam each weight moves by about lr per step whatever its fan-in, so the
+            summed drive of the V_S → P_S kernel (1404 inputs per P_S unit) can grow about 1404 / 20 times
+            faster than that of P_M → P_S; a scale of 1/√1404 ≈ 0.027 evens that out. The paper: none.
         motor_weight: w_P of the training loss (the paper: 1). E_V sums 3072 pixels per step and E_P
             20 softmax units, so with w_P = 1 the vision error dominates every shared weight,
             including the P pathway's through the P_S → V_S lateral kernel.
@@ -144,6 +149,7 @@ class PVMDNNModule(L.LightningModule):
         fast_reset: float = 0.0,
         pathway_swap: float = 0.0,
         slow_state_penalty: float = 0.0,
+        lr_scales: dict[str, float] | None = None,
     ) -> None:
         super().__init__()
         if image_log_every_n_epochs < 1:
@@ -198,6 +204,13 @@ class PVMDNNModule(L.LightningModule):
             float(fast_reset),
         )
         self.pathway_swap = float(pathway_swap)
+        names = dict(self.named_parameters())
+        for name, scale in (lr_scales or {}).items():
+            if name not in names:
+                raise ValueError(f"model.lr_scales: no parameter named {name!r}; expected one of e.g. network.k_v2p")
+            if not (scale > 0 and scale < float("inf")):
+                raise ValueError(f"model.lr_scales.{name} must be a finite number > 0, got {scale}")
+        self.lr_scales = {k: float(v) for k, v in (lr_scales or {}).items()}
         layers = recognition_layers or list(SLOW_LAYERS)
         per_modality = layers if isinstance(layers, dict) else {"vision": layers, "motor": layers}
         for modality, chosen in per_modality.items():
@@ -441,7 +454,15 @@ class PVMDNNModule(L.LightningModule):
             raise ValueError("the checkpoint was made by a model of other sizes:\n  " + "\n  ".join(diffs))
 
     def configure_optimizers(self) -> torch.optim.Optimizer | dict[str, Any]:
-        optimizer = self.optimizer_factory(self.parameters())
+        if self.lr_scales:
+            named = dict(self.named_parameters())
+            groups = [{"params": [p for k, p in named.items() if k not in self.lr_scales]}]
+            groups += [{"params": [named[k]], "lr_scale": s} for k, s in self.lr_scales.items()]
+            optimizer = self.optimizer_factory(groups)
+            for group in optimizer.param_groups:  # the factory set every group's lr; scale the chosen ones
+                group["lr"] = group["lr"] * group.get("lr_scale", 1.0)
+        else:
+            optimizer = self.optimizer_factory(self.parameters())
         if self.lr_scheduler_factory is None:
             return optimizer
         scheduler = self.lr_scheduler_factory(optimizer)

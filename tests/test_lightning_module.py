@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from functools import partial
+
 import pytest
 import torch
 from conftest import TINY_IMAGE, TINY_PROPRIO, TINY_VISUAL, smooth_sequences
@@ -228,3 +230,31 @@ def test_the_slow_state_penalty_is_the_mean_square_of_the_slow_internal_states_a
     penalty = PVMDNNModule.slow_state_activity(rollout)
     penalty.backward()
     assert module.network.initial_states["PS"].grad.abs().sum() > 0  # it reaches the slow states' causes
+
+
+def test_lr_scales_give_a_parameter_its_own_learning_rate_under_the_schedule():
+    module = make_module(lr_scales={"network.k_v2p": 0.1})
+    module.optimizer_factory = partial(torch.optim.Adam, lr=0.01)
+    module.lr_scheduler_factory = partial(torch.optim.lr_scheduler.StepLR, step_size=1, gamma=0.5)
+    out = module.configure_optimizers()
+    opt, sched = out["optimizer"], out["lr_scheduler"]["scheduler"]
+    rest, lateral = opt.param_groups
+    assert lateral["params"] == [module.network.k_v2p] and lateral["lr"] == pytest.approx(0.001)
+    assert rest["lr"] == pytest.approx(0.01) and all(p is not module.network.k_v2p for p in rest["params"])
+    assert sum(len(g["params"]) for g in opt.param_groups) == len(list(module.parameters()))
+    # Adam's first step moves each weight by about lr: the scaled kernel moves a tenth as far as k_p2v
+    _, e_v, e_p = module.losses(tiny_batch())
+    (e_v + e_p).backward()
+    start = {n: p.detach().clone() for n, p in module.named_parameters()}
+    opt.step()
+    moved = {k: (dict(module.named_parameters())[k] - start[k]).abs().max().item() for k in start}
+    assert moved["network.k_v2p"] == pytest.approx(0.001, rel=1e-3)
+    assert moved["network.k_p2v"] == pytest.approx(0.01, rel=1e-3)
+    sched.step()  # the schedule scales both groups alike
+    assert lateral["lr"] == pytest.approx(0.0005) and rest["lr"] == pytest.approx(0.005)
+
+
+@pytest.mark.parametrize("scales", [{"network.nope": 0.1}, {"network.k_v2p": 0.0}])
+def test_lr_scales_are_checked(scales):
+    with pytest.raises(ValueError, match="model.lr_scales"):
+        make_module(lr_scales=scales)
