@@ -492,13 +492,15 @@ class PVMDNN(nn.Module):
             v_in = (1.0 - beta) * v_in + beta * vision[:, reset_step]
             m_in = (1.0 - beta) * m_in + beta * motor[:, reset_step]
         if source is not None:  # a swapped pathway is fed the input of the trajectory it carries on
-            for layer, x in (("VS", v_in), ("PS", m_in)):
-                if layer in keep:  # keep is per sequence here: (B, 1, ...) or a number -> (B, 1, 1)
-                    m = torch.as_tensor(keep[layer], dtype=x.dtype, device=x.device).reshape(-1, 1, 1)
-                    if layer == "VS":
-                        v_in = replaced(x, m.expand(x.shape[0], 1, 1))
-                    else:
-                        m_in = replaced(x, m.expand(x.shape[0], 1, 1))
+
+            def input_mask(layer: str, x: Tensor) -> Tensor:  # keep is per sequence here: -> (B, 1, 1)
+                m = torch.as_tensor(keep[layer], dtype=x.dtype, device=x.device).reshape(-1, 1, 1)
+                return m.expand(x.shape[0], 1, 1)
+
+            if "VS" in keep:
+                v_in = replaced(v_in, input_mask("VS", v_in))
+            if "PS" in keep:
+                m_in = replaced(m_in, input_mask("PS", m_in))
         v_ext = torch.cat([v_in.unsqueeze(1), vision[:, reset_step + 1 : steps]], 1)  # (B, T - t_r, H, W)
         m_ext = torch.cat([m_in.unsqueeze(1), motor[:, reset_step + 1 : steps]], 1)  # (B, T - t_r, D, S)
         second = self.rollout(State(u, v), steps - reset_step, "closed", v_ext, m_ext, record, teacher_forcing=beta)
