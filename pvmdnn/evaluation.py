@@ -139,6 +139,16 @@ def slow_layer_stats(rollout: Rollout, start: int) -> dict[str, dict[str, float]
     return out
 
 
+def _neutral_masks(u0: dict[str, Tensor], layers: Sequence[str]) -> dict[str, Tensor]:
+    """``keep`` of :meth:`PVMDNN.rollout_with_reset` that resets (or swaps) ``layers`` in every sequence."""
+    return {k: x.new_zeros(x.shape[0], *([1] * (x.dim() - 1))) for k, x in u0.items() if k in layers}
+
+
+def _next_sequence(batch_size: int, device: torch.device) -> Tensor:
+    """``source`` b + 1 mod B: every sequence swaps with the next primitive of the batch."""
+    return (torch.arange(batch_size, device=device) + 1) % batch_size
+
+
 def coupling_scores(
     network: PVMDNN, codec: SoftmaxCodec, batch: dict[str, Tensor], reset_step: int | None = None
 ) -> dict[str, float]:
@@ -179,14 +189,13 @@ def coupling_scores(
             return network.imagine(u, vision[:, 0], motor[:, 0], steps)
 
         def reset(neutral: tuple[str, ...], source: Tensor | None = None) -> Rollout:
-            keep = {k: x.new_zeros(x.shape[0], *([1] * (x.dim() - 1))) for k, x in u0.items() if k in neutral}
-            return network.rollout_with_reset(u0, steps, vision, motor, t_r, keep, source=source)
+            return network.rollout_with_reset(u0, steps, vision, motor, t_r, _neutral_masks(u0, neutral), source=source)
 
         visual_neutral, proprio_neutral = generate(VISUAL_LAYERS), generate(PROPRIO_LAYERS)
         visual_reset, proprio_reset, plain = reset(VISUAL_LAYERS), reset(PROPRIO_LAYERS), generate(())
         batch_size = vision.shape[0]
         if batch_size > 1:
-            source = (torch.arange(batch_size, device=vision.device) + 1) % batch_size
+            source = _next_sequence(batch_size, vision.device)
             visual_swap, proprio_swap = reset(VISUAL_LAYERS, source), reset(PROPRIO_LAYERS, source)
     after = slice(t_r, None)  # entries t_r.. predict frames t_r+1..
     swap = {}
@@ -232,13 +241,13 @@ def swap_recovery(
         raise ValueError(f"swap_recovery needs at least 2 sequences to swap between, got {batch_size}")
     if not all(swap_step - 1 <= t < steps for t in at):
         raise ValueError(f"swap_recovery: every step in at={list(at)} must be in [{swap_step - 1}, {steps - 1}]")
-    source = (torch.arange(batch_size, device=vision.device) + 1) % batch_size
+    source = _next_sequence(batch_size, vision.device)
     out = {}
     with torch.no_grad():
         u0 = network.learned_initial_internal(batch["idxd"])
         plain = network.rollout(u0, steps, "closed", vision, motor, "all")
         for name, layers in (("V", VISUAL_LAYERS), ("P", PROPRIO_LAYERS)):
-            keep = {k: x.new_zeros(batch_size, *([1] * (x.dim() - 1))) for k, x in u0.items() if k in layers}
+            keep = _neutral_masks(u0, layers)
             swapped = network.rollout_with_reset(u0, steps, vision, motor, swap_step, keep, "all", source=source)
             own, src = {}, {}
             for k in LAYERS:
