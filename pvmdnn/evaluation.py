@@ -15,7 +15,7 @@ from torch import Tensor
 
 from pvmdnn.codec import SoftmaxCodec
 from pvmdnn.ers import ErrorRegression, ERSConfig, ERSResult, entrain
-from pvmdnn.network import LAYERS, PROPRIO_LAYERS, PVMDNN, SLOW_LAYERS, VISUAL_LAYERS, Rollout
+from pvmdnn.network import LAYERS, PROPRIO_LAYERS, PVMDNN, SLOW_LAYERS, VISUAL_LAYERS, Rollout, swap_partners
 from pvmdnn.recognition import Reference, build_reference, gesture_accuracy, nearest_labels, segment_accuracy
 
 #: Experiment 2's four conditions: name -> (kind, modality).
@@ -144,11 +144,6 @@ def _neutral_masks(u0: dict[str, Tensor], layers: Sequence[str]) -> dict[str, Te
     return {k: x.new_zeros(x.shape[0], *([1] * (x.dim() - 1))) for k, x in u0.items() if k in layers}
 
 
-def _next_sequence(batch_size: int, device: torch.device) -> Tensor:
-    """``source`` b + 1 mod B: every sequence swaps with the next primitive of the batch."""
-    return (torch.arange(batch_size, device=device) + 1) % batch_size
-
-
 def coupling_scores(
     network: PVMDNN, codec: SoftmaxCodec, batch: dict[str, Tensor], reset_step: int | None = None
 ) -> dict[str, float]:
@@ -193,17 +188,17 @@ def coupling_scores(
 
         visual_neutral, proprio_neutral = generate(VISUAL_LAYERS), generate(PROPRIO_LAYERS)
         visual_reset, proprio_reset, plain = reset(VISUAL_LAYERS), reset(PROPRIO_LAYERS), generate(())
-        batch_size = vision.shape[0]
-        if batch_size > 1:
-            source = _next_sequence(batch_size, vision.device)
+        after = slice(t_r, None)  # entries t_r.. predict frames t_r+1..
+        swap = {}
+        if vision.shape[0] > 1:
+            source = swap_partners(vision.shape[0], 1, vision.device)
             visual_swap, proprio_swap = reset(VISUAL_LAYERS, source), reset(PROPRIO_LAYERS, source)
-    after = slice(t_r, None)  # entries t_r.. predict frames t_r+1..
-    swap = {}
-    if batch_size > 1:
-        swap = {
-            "vision_mse_visual_swap": vision_mse(visual_swap.vision[:, after], vision[:, t_r + 1 :]),
-            "joint_rmse_deg_proprio_swap": joint_rmse_deg(codec, proprio_swap.motor[:, after], joints[:, t_r + 1 :]),
-        }
+            swap = {
+                "vision_mse_visual_swap": vision_mse(visual_swap.vision[:, after], vision[:, t_r + 1 :]),
+                "joint_rmse_deg_proprio_swap": joint_rmse_deg(
+                    codec, proprio_swap.motor[:, after], joints[:, t_r + 1 :]
+                ),
+            }
     return swap | {
         "vision_mse_visual_neutral": vision_mse(visual_neutral.vision, vision[:, 1:]),
         "joint_rmse_deg_proprio_neutral": joint_rmse_deg(codec, proprio_neutral.motor, joints[:, 1:]),
@@ -233,7 +228,8 @@ def swap_recovery(
     ``joint_rmse_deg`` is the joint error against this primitive at those steps.
 
     Returns:
-        pathway -> {"own": layer -> [distance per step], "source": ..., "joint_rmse_deg": [...], "steps": at}.
+        pathway -> {"own": layer -> [distance per step], "source": ..., "joint_rmse_deg": [...], "steps": at,
+        "swap_step": t_r}.
     """
     vision, motor, joints = batch["vision"], batch["motor"], batch["joints"]
     steps, batch_size = vision.shape[1] - 1, vision.shape[0]
@@ -241,7 +237,7 @@ def swap_recovery(
         raise ValueError(f"swap_recovery needs at least 2 sequences to swap between, got {batch_size}")
     if not all(swap_step - 1 <= t < steps for t in at):
         raise ValueError(f"swap_recovery: every step in at={list(at)} must be in [{swap_step - 1}, {steps - 1}]")
-    source = _next_sequence(batch_size, vision.device)
+    source = swap_partners(batch_size, 1, vision.device)
     out = {}
     with torch.no_grad():
         u0 = network.learned_initial_internal(batch["idxd"])
@@ -255,7 +251,13 @@ def swap_recovery(
                 own[k] = [float((a[:, t] - p[:, t]).pow(2).mean()) for t in at]
                 src[k] = [float((a[:, t] - p[source, t]).pow(2).mean()) for t in at]
             err = (codec.decode(swapped.motor) - joints[:, 1:]).pow(2).mean((0, 2)).sqrt()  # (T,)
-            out[name] = {"own": own, "source": src, "joint_rmse_deg": [float(err[t]) for t in at], "steps": list(at)}
+            out[name] = {
+                "own": own,
+                "source": src,
+                "joint_rmse_deg": [float(err[t]) for t in at],
+                "steps": list(at),
+                "swap_step": int(swap_step),
+            }
     return out
 
 

@@ -22,7 +22,16 @@ from pvmdnn.evaluation import (
     outside_inference_mode,
     recognition_targets,
 )
-from pvmdnn.network import FAST_LAYERS, LAYERS, PROPRIO_LAYERS, PVMDNN, SLOW_LAYERS, Rollout, prediction_errors
+from pvmdnn.network import (
+    FAST_LAYERS,
+    LAYERS,
+    PROPRIO_LAYERS,
+    PVMDNN,
+    SLOW_LAYERS,
+    Rollout,
+    prediction_errors,
+    swap_partners,
+)
 
 SIZE_KEYS = ("image_size", "num_joints", "softmax_units", "num_sequences", "visual", "proprio")
 
@@ -260,7 +269,7 @@ class PVMDNNModule(L.LightningModule):
             t_r = int(torch.randint(1, steps, ()))  # one swap step per batch
             keep = self.drop_intentions(u0, pathway_swap, return_masks=True)
             shift = int(torch.randint(1, batch_size, ()))  # partner b + shift (mod B): never the sequence itself
-            source = (torch.arange(batch_size, device=vision.device) + shift) % batch_size
+            source = swap_partners(batch_size, shift, vision.device)
             return self.network.rollout_with_reset(
                 u0, steps, vision, motor, t_r, keep, record, teacher_forcing, source=source
             )

@@ -531,6 +531,14 @@ class PVMDNN(nn.Module):
         return self.rollout(initial, vision.shape[1], "open", vision, motor, record)
 
 
+def swap_partners(batch_size: int, shift: int = 1, device: torch.device | str | None = None) -> Tensor:
+    """``source`` of :meth:`PVMDNN.rollout_with_reset` that swaps sequence b with b + ``shift`` mod B.
+
+    With 1 <= shift < B no sequence is its own partner.
+    """
+    return (torch.arange(batch_size, device=device) + shift) % batch_size
+
+
 def prediction_errors(rollout: Rollout, vision_target: Tensor, motor_target: Tensor) -> tuple[Tensor, Tensor]:
     """Per-sequence E_V and E_P of Eq. (6)-(7).
 

@@ -69,7 +69,7 @@ def swap_table(rec: dict) -> list[str]:
             continue
         r = rec[name]
         lines += [
-            f"The {title} pathway swapped at t = {r['steps'][1] if len(r['steps']) > 1 else '?'}:",
+            f"The {title} pathway swapped at t = {r['swap_step']}:",
             "",
             "| layer | " + " | ".join(f"t = {t}" for t in r["steps"]) + " |",
             "|---" * (len(r["steps"]) + 1) + "|",
