@@ -34,6 +34,7 @@ from pvmdnn.network import (
 )
 
 SIZE_KEYS = ("image_size", "num_joints", "softmax_units", "num_sequences", "visual", "proprio")
+AID_PATHWAYS = ("both", "visual", "proprioceptive")  # which pathway the training aids may drop, reset or swap
 
 
 def _norm(value: Any) -> Any:
@@ -117,6 +118,10 @@ class PVMDNNModule(L.LightningModule):
             *switch* primitives, following the other pathway through the lateral kernels, which is what ERS on
             one modality asks of the unobserved pathway when the observed primitive changes. A training aid;
             the paper: 0 (the default). Not combined with ``pathway_reset`` / ``fast_reset``.
+        aid_pathways: Which pathway the four aids above may drop, reset or swap: ``"both"`` (each with equal
+            chance, the default), ``"visual"`` or ``"proprioceptive"`` (that one only, with the full
+            probability). ``"visual"`` with ``pathway_swap`` trains only V to follow P_S back to the
+            ongoing primitive, the direction ERS on proprioception needs for recalling vision.
         slow_state_penalty: λ of an activity penalty added to the training loss, λ Σ_t (mean_i (u_i^t)² of V_S +
             mean_i (u_i^t)² of P_S) per sequence: it keeps the slow layers' internal states out of the tanh's
             flat tails, where a layer no longer responds to its inputs (the lateral V_S → P_S drive was found to
@@ -157,6 +162,7 @@ class PVMDNNModule(L.LightningModule):
         pathway_reset: float = 0.0,
         fast_reset: float = 0.0,
         pathway_swap: float = 0.0,
+        aid_pathways: str = "both",
         slow_state_penalty: float = 0.0,
         lr_scales: dict[str, float] | None = None,
     ) -> None:
@@ -202,6 +208,8 @@ class PVMDNNModule(L.LightningModule):
                 f"model.pathway_swap ({pathway_swap}) cannot be combined with model.pathway_reset ({pathway_reset}) "
                 f"or model.fast_reset ({fast_reset}): set the others to 0"
             )
+        if aid_pathways not in AID_PATHWAYS:
+            raise ValueError(f"model.aid_pathways must be one of {list(AID_PATHWAYS)}, got {aid_pathways!r}")
         if teacher_forcing_epochs is not None and teacher_forcing_epochs < 1:
             raise ValueError(f"model.teacher_forcing_epochs must be >= 1 or null, got {teacher_forcing_epochs}")
         self.vision_weight, self.motor_weight = float(vision_weight), float(motor_weight)
@@ -213,6 +221,7 @@ class PVMDNNModule(L.LightningModule):
             float(fast_reset),
         )
         self.pathway_swap = float(pathway_swap)
+        self.aid_pathways = aid_pathways
         names = dict(self.named_parameters())
         for name, scale in (lr_scales or {}).items():
             if name not in names:
@@ -254,20 +263,22 @@ class PVMDNNModule(L.LightningModule):
         self._check_batch(batch)
         u0 = self.network.learned_initial_internal(batch["idxd"])
         if intention_dropout > 0:
-            u0 = self.drop_intentions(u0, intention_dropout)
+            u0 = self.drop_intentions(u0, intention_dropout, pathways=self.aid_pathways)
         vision, motor = batch["vision"], batch["motor"]
         steps = vision.shape[1] - 1
         if (pathway_reset > 0 or fast_reset > 0) and steps >= 2:
             t_r = int(torch.randint(1, steps, ()))  # one reset step per batch
-            keep = self.drop_intentions(u0, pathway_reset, return_masks=True)
+            keep = self.drop_intentions(u0, pathway_reset, return_masks=True, pathways=self.aid_pathways)
             if fast_reset > 0:
-                fast = self.drop_intentions(u0, fast_reset, return_masks=True, layers=FAST_LAYERS)
+                fast = self.drop_intentions(
+                    u0, fast_reset, return_masks=True, layers=FAST_LAYERS, pathways=self.aid_pathways
+                )
                 keep = {k: m * fast[k] for k, m in keep.items()}
             return self.network.rollout_with_reset(u0, steps, vision, motor, t_r, keep, record, teacher_forcing)
         batch_size = vision.shape[0]
         if pathway_swap > 0 and steps >= 2 and batch_size >= 2:
             t_r = int(torch.randint(1, steps, ()))  # one swap step per batch
-            keep = self.drop_intentions(u0, pathway_swap, return_masks=True)
+            keep = self.drop_intentions(u0, pathway_swap, return_masks=True, pathways=self.aid_pathways)
             shift = int(torch.randint(1, batch_size, ()))  # partner b + shift (mod B): never the sequence itself
             source = swap_partners(batch_size, shift, vision.device)
             return self.network.rollout_with_reset(
@@ -277,17 +288,31 @@ class PVMDNNModule(L.LightningModule):
 
     @staticmethod
     def drop_intentions(
-        u0: dict[str, Tensor], p: float, return_masks: bool = False, layers: tuple[str, ...] = LAYERS
+        u0: dict[str, Tensor],
+        p: float,
+        return_masks: bool = False,
+        layers: tuple[str, ...] = LAYERS,
+        pathways: str = "both",
     ) -> dict[str, Tensor]:
         """u^0 with, per sequence and with probability p, one pathway's layers set to the neutral 0.
 
-        A draw r ~ U(0, 1) per sequence: r < p/2 neutralises the proprioceptive layers, p/2 <= r < p the
-        visual ones (torch's global generator, so seeded runs repeat); only layers in ``layers`` are
-        touched. With ``return_masks`` the per-layer 0/1 multipliers (B, 1, ...) are returned instead.
+        A draw r ~ U(0, 1) per sequence (torch's global generator, so seeded runs repeat). With
+        ``pathways="both"``, r < p/2 neutralises the proprioceptive layers and p/2 <= r < p the visual ones;
+        with ``"visual"`` / ``"proprioceptive"``, r < p neutralises that pathway and the other is never
+        touched. Only layers in ``layers`` are touched. With ``return_masks`` the per-layer 0/1 multipliers
+        (B, 1, ...) are returned instead.
         """
         ref = u0["PS"]
         r = torch.rand(ref.shape[0], device=ref.device)
-        keep = {"P": r >= p / 2, "V": (r < p / 2) | (r >= p)}  # (B,) bool
+        never = torch.ones_like(r, dtype=torch.bool)
+        if pathways == "both":
+            keep = {"P": r >= p / 2, "V": (r < p / 2) | (r >= p)}  # (B,) bool
+        elif pathways == "visual":
+            keep = {"P": never, "V": r >= p}
+        elif pathways == "proprioceptive":
+            keep = {"P": r >= p, "V": never}
+        else:
+            raise ValueError(f"pathways must be one of {list(AID_PATHWAYS)}, got {pathways!r}")
         out = {}
         for k, x in u0.items():
             m = keep["P" if k in PROPRIO_LAYERS else "V"] | (k not in layers)

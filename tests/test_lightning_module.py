@@ -39,6 +39,26 @@ def test_intention_dropout_neutralises_one_pathway_per_dropped_sequence():
     assert PVMDNNModule.drop_intentions(u0, 0.0)["VS"].equal(u0["VS"])
 
 
+@pytest.mark.parametrize("pathways, touched", [("visual", VISUAL_LAYERS), ("proprioceptive", PROPRIO_LAYERS)])
+def test_aid_pathways_restricts_the_drop_to_one_pathway_at_the_full_probability(pathways, touched):
+    module = make_module()
+    u0 = module.network.learned_initial_internal(torch.arange(4).repeat(50))  # 200 sequences
+    torch.manual_seed(4)
+    keep = PVMDNNModule.drop_intentions(u0, 0.5, return_masks=True, pathways=pathways)
+    dropped = {k: keep[k].flatten() == 0 for k in LAYERS}
+    for k in LAYERS:
+        if k in touched:
+            assert torch.equal(dropped[k], dropped[touched[0]])
+        else:
+            assert not dropped[k].any()  # the other pathway is never touched
+    assert 70 < int(dropped[touched[0]].sum()) < 130  # about p = 50% of 200, not p/2
+
+
+def test_aid_pathways_rejects_an_unknown_pathway():
+    with pytest.raises(ValueError, match="model.aid_pathways must be one of"):
+        make_module(aid_pathways="vision")
+
+
 def test_a_fast_reset_mask_spares_the_slow_layers():
     module = make_module()
     u0 = module.network.learned_initial_internal(torch.arange(4).repeat(50))
