@@ -475,6 +475,17 @@ def _conv_fn(w: Tensor, pads: tuple[int, int, int, int], bias: Tensor | None = N
     return lambda x: _pad_conv(x, w, pads, bias)
 
 
+def _strided_conv_fn(w: Tensor, stride: int, native: bool):
+    """x -> conv2d(x, w, stride=stride); the native (im2col) kernel for small batches.
+
+    At batch 1 oneDNN's strided conv of V_M into V_S takes about three times as long as the native one.
+    """
+    k, st = list(w.shape[2:]), [stride, stride]
+    if native:
+        return lambda x: torch.ops.aten._slow_conv2d_forward(x, w, k, None, st, [0, 0])
+    return lambda x: F.conv2d(x, w, stride=stride)
+
+
 def _convT_fn(w: Tensor, stride: int, output_padding, native: bool):
     """x -> conv_transpose2d(x, w, stride, output_padding); the native kernel for small batches."""
     k = list(w.shape[2:])
@@ -594,7 +605,7 @@ class _Rollout(torch.autograd.Function):
         conv_s = _conv_fn(W_s, plan.pad_s)
         native = not cl and ref.device.type == "cpu"  # small batches on CPU: the native kernel
         smT = _convT_fn(W_sm, plan.s[2], plan.op_sm, native=native)
-        s2 = plan.s[2]
+        ms = _strided_conv_fn(W_ms, plan.s[2], native=native)
         xin_all = None  # the external frames' part of every step's V_F drive, one batched conv
         if vision_ext or tf_v:
             conv_ext = conv_in if vision_ext else _conv_fn(W_in * beta, plan.pad_in)
@@ -625,7 +636,7 @@ class _Rollout(torch.autograd.Function):
             # V_S (+ lateral from P_S at t-1)
             cs = torch.addmm(b_lat, wpx[:, sl_ps], K_p2v).view(B, c_s, *plan.sz_s)
             cs += conv_s(ws)
-            cs += F.conv2d(wm, W_ms, stride=s2)
+            cs += ms(wm)
             us = torch.add(cs, us, alpha=al_s, out=USt[t])
             wf_new = _act(uf, WFt[t + 1])
             _act(um, WMt[t + 1])
@@ -684,8 +695,9 @@ class _Rollout(torch.autograd.Function):
             else _conv_fn(_flipT(W_in).mul_(0.5), plan.apad_in)
         )
         adj_s = _conv_fn(_flipT(W["W_s"]).mul_(0.5), plan.apad_s)
-        adj_ms = _convT_fn(W["W_ms"] * 0.5, s2, plan.op_ms, native=not cl and WF.device.type == "cpu")
-        W_sm_h = W["W_sm"] * 0.5
+        native = not cl and WF.device.type == "cpu"
+        adj_ms = _convT_fn(W["W_ms"] * 0.5, s2, plan.op_ms, native=native)
+        adj_sm = _strided_conv_fn(W["W_sm"] * 0.5, s2, native=native)
         K_p2vT, K_v2pT = W["K_p2v"].t() * 0.5, W["K_v2p"].t() * 0.5
         W_p_h, W_mo = W["W_p"] * 0.5, W["W_mo"]
         chans = [cfb, c_m]
@@ -779,7 +791,7 @@ class _Rollout(torch.autograd.Function):
             gwm = F.conv2d(YM, A_m)
             gwm += adj_ms(qs)
             gws = adj_s(qs)
-            gws += F.conv2d(qm, W_sm_h, stride=s2)
+            gws += adj_sm(qm)
             gwp[:, sl_s] += torch.mm(qs.reshape(B, -1), K_p2vT)
             # inputs of step t
             if not vision_ext and (t > 0 or need_x):
