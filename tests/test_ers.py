@@ -119,16 +119,22 @@ def test_result_fields(trained):
 
 
 def test_zero_weights_reproduce_the_closed_loop(trained):
-    """Without minimisation the sliding warm start must reproduce one closed-loop trajectory."""
+    """Without minimisation the sliding warm start must reproduce one closed-loop trajectory.
+
+    In float64: in float32 the window's re-rollouts and the single rollout may differ by rounding
+    (about 1e-6 after 8 steps since the strided V_M -> V_S conv runs on the native kernel at batch 1).
+    """
     net, vision, motor = trained
+    net = copy.deepcopy(net).double()
+    vision, motor = vision.double(), motor.double()
     ers = ErrorRegression(net, small_config(window=2, iterations=2))
-    res = ers.run(vision, motor, steps=8, modality=torch.zeros(N_SEQ, 2), record="all")
+    res = ers.run(vision, motor, steps=8, modality=torch.zeros(N_SEQ, 2, dtype=torch.float64), record="all")
     with torch.no_grad():
         r = net.rollout(net.neutral_initial_internal(N_SEQ), 8, "closed", vision, motor, record="all")
-    torch.testing.assert_close(res.vision, r.vision, rtol=0, atol=1e-6)
-    torch.testing.assert_close(res.motor, r.motor, rtol=0, atol=1e-6)
+    torch.testing.assert_close(res.vision, r.vision, rtol=0, atol=1e-12)
+    torch.testing.assert_close(res.motor, r.motor, rtol=0, atol=1e-12)
     for k, x in r.activations.items():
-        torch.testing.assert_close(res.activations[k], x, rtol=0, atol=1e-6)
+        torch.testing.assert_close(res.activations[k], x, rtol=0, atol=1e-12)
 
 
 @pytest.mark.parametrize("dtype,atol", [(torch.float64, 1e-10), (torch.float32, 1e-4)])
