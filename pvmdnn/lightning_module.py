@@ -118,10 +118,11 @@ class PVMDNNModule(L.LightningModule):
             *switch* primitives, following the other pathway through the lateral kernels, which is what ERS on
             one modality asks of the unobserved pathway when the observed primitive changes. A training aid;
             the paper: 0 (the default). Not combined with ``pathway_reset`` / ``fast_reset``.
-        aid_pathways: Which pathway the four aids above may drop, reset or swap: ``"both"`` (each with equal
-            chance, the default), ``"visual"`` or ``"proprioceptive"`` (that one only, with the full
-            probability). ``"visual"`` with ``pathway_swap`` trains only V to follow P_S back to the
-            ongoing primitive, the direction ERS on proprioception needs for recalling vision.
+        aid_pathways: Which pathway ``intention_dropout``, ``pathway_reset``, ``fast_reset`` and
+            ``pathway_swap`` act on: ``"both"`` (each with equal chance, the default), ``"visual"`` or
+            ``"proprioceptive"`` (that one only, with the full probability). ``"visual"`` with
+            ``pathway_swap`` asks only V to follow P_S back to the ongoing primitive, the direction ERS
+            on proprioception needs for recalling vision (docs/results.md reports what it gave).
         slow_state_penalty: λ of an activity penalty added to the training loss, λ Σ_t (mean_i (u_i^t)² of V_S +
             mean_i (u_i^t)² of P_S) per sequence: it keeps the slow layers' internal states out of the tanh's
             flat tails, where a layer no longer responds to its inputs (the lateral V_S → P_S drive was found to
