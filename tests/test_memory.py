@@ -27,11 +27,12 @@ def step():
     (e_v + e_p).mean().backward()
 for _ in range(3):  # warm-up: the heap takes a few calls to reach its steady size
     step()
-before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-for _ in range(3):
+faults = []  # per call: one call may still grow the heap once, so the test compares medians
+for _ in range(5):
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     step()
-faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
-print(json.dumps({"applied": applied, "again": keep_freed_memory(), "faults": faults}))
+    faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+print(json.dumps({"applied": applied, "again": keep_freed_memory(), "faults": sorted(faults)[2]}))
 """
 
 
@@ -48,6 +49,6 @@ def test_large_blocks_are_reused_without_page_faults():
     kept, default = run_child(True), run_child(False)
     assert kept["applied"] and kept["again"]
     assert not default["applied"]
-    # three Table-1 training steps (batch 8, 40 steps): the histories BPTT keeps are tens of MB each
-    assert default["faults"] > 10_000, default  # fresh pages at every call
+    # median of five Table-1 training steps (batch 8, 40 steps): BPTT's histories are tens of MB each
+    assert default["faults"] > 2_000, default  # fresh pages at every call
     assert kept["faults"] < 0.1 * default["faults"], (kept, default)
