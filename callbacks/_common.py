@@ -8,9 +8,26 @@ import torch
 from pvmdnn.evaluation import outside_inference_mode
 
 
+def validation_count(trainer: L.Trainer) -> int:
+    """How many validation epochs have ended, this one included, derived from the trainer's state.
+
+    With ``check_val_every_n_epoch = n`` validation ends epochs n, 2n, ...: the count is
+    ``(current_epoch + 1) // n``, so it survives a resume. With ``check_val_every_n_epoch = None``
+    (validation every ``val_check_interval`` batches) it is ``global_step // val_check_batch``.
+    """
+    period = getattr(trainer, "check_val_every_n_epoch", 1)
+    if period:
+        return (trainer.current_epoch + 1) // period
+    return trainer.global_step // max(int(trainer.val_check_batch), 1)
+
+
 def due(trainer: L.Trainer, every_n_epochs: int) -> bool:
-    """True on validation epochs the callback should run on (never during the sanity check)."""
-    return not trainer.sanity_checking and (trainer.current_epoch + 1) % every_n_epochs == 0
+    """True on every ``every_n_epochs``-th validation epoch (never during the sanity check).
+
+    The period counts validation epochs, not training epochs: with ``check_val_every_n_epoch: 50``
+    and ``every_n_epochs: 2`` a callback runs after epochs 100, 200, ...
+    """
+    return not trainer.sanity_checking and validation_count(trainer) % every_n_epochs == 0
 
 
 def figure_writers(trainer: L.Trainer) -> list:

@@ -48,6 +48,26 @@ def test_callbacks_skip_the_sanity_check_and_follow_their_period():
     ]
 
 
+def test_the_period_counts_validation_epochs_not_training_epochs():
+    # validation after epochs 50, 100, 150, 200: every 2nd of them is after epochs 100 and 200
+    ends = [e for e in range(200) if (e + 1) % 50 == 0]
+    runs = [
+        e + 1
+        for e in ends
+        if due(SimpleNamespace(sanity_checking=False, current_epoch=e, check_val_every_n_epoch=50), 2)
+    ]
+    assert runs == [100, 200]
+    # validation by steps (check_val_every_n_epoch None): every 2nd of the runs after 30, 60, 90, 120 steps
+    steps = [30, 60, 90, 120]
+    trainer = [
+        SimpleNamespace(
+            sanity_checking=False, current_epoch=0, check_val_every_n_epoch=None, global_step=s, val_check_batch=30
+        )
+        for s in steps
+    ]
+    assert [s for s, t in zip(steps, trainer) if due(t, 2)] == [60, 120]
+
+
 @pytest.mark.parametrize("cls", [GenerationCheck, InitialStatePCA, ERSEvaluation])
 def test_bad_period_is_refused(cls):
     with pytest.raises(ValueError, match="every_n_epochs"):
