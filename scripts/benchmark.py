@@ -27,7 +27,11 @@ everything as JSON.
 Usage::
 
     PYTHONPATH=. python scripts/benchmark.py [--threads 1] [--device cpu|cuda] [--repeats 5]
-        [--quick] [--tiny] [--out benchmarks/results.json]
+        [--quick] [--tiny] [--compile] [--out benchmarks/results.json]
+
+``--compile`` adds a third implementation, the reference with its time step under
+``torch.compile`` (Inductor), timed against the reference for training, ERS at batch 1 and
+generation: what compiling the plain code buys, next to the hand-written fast path.
 """
 
 from __future__ import annotations
@@ -174,18 +178,17 @@ class Generate:
             )
 
 
-def time_pair(make, repeats: int, warmup: int, device: torch.device) -> dict:
-    """Median seconds of make(impl)() for both implementations, interleaved."""
-    """Median wall seconds of make(impl)() for both implementations, interleaved.
+def time_pair(make, repeats: int, warmup: int, device: torch.device, impls: tuple[str, str] = IMPLS) -> dict:
+    """Median wall seconds of make(impl)() for two implementations, interleaved; ratio first / second.
 
     Also the median process CPU seconds (user + system, all threads) of the same runs: on a shared
     machine a single-threaded run's CPU time does not count the time it waited for a core.
     """
-    runs = {impl: make(impl) for impl in IMPLS}
-    times: dict[str, list[float]] = {impl: [] for impl in IMPLS}
-    cpu: dict[str, list[float]] = {impl: [] for impl in IMPLS}
+    runs = {impl: make(impl) for impl in impls}
+    times: dict[str, list[float]] = {impl: [] for impl in impls}
+    cpu: dict[str, list[float]] = {impl: [] for impl in impls}
     for i in range(warmup + repeats):
-        order = IMPLS if i % 2 == 0 else IMPLS[::-1]
+        order = impls if i % 2 == 0 else impls[::-1]
         for impl in order:
             sync(device)
             t0, c0 = time.perf_counter(), time.process_time()
@@ -194,18 +197,52 @@ def time_pair(make, repeats: int, warmup: int, device: torch.device) -> dict:
             if i >= warmup:
                 times[impl].append(time.perf_counter() - t0)
                 cpu[impl].append(time.process_time() - c0)
-    ref, fast = (statistics.median(times[impl]) for impl in IMPLS)
-    ref_cpu, fast_cpu = (statistics.median(cpu[impl]) for impl in IMPLS)
+    a, b = impls
+    med = {impl: statistics.median(times[impl]) for impl in impls}
+    med_cpu = {impl: statistics.median(cpu[impl]) for impl in impls}
     return {
-        "reference_s": ref,
-        "fast_s": fast,
-        "ratio": ref / fast,
-        "reference_cpu_s": ref_cpu,
-        "fast_cpu_s": fast_cpu,
-        "cpu_ratio": ref_cpu / fast_cpu,
-        "reference_runs_s": times["reference"],
-        "fast_runs_s": times["fast"],
+        f"{a}_s": med[a],
+        f"{b}_s": med[b],
+        "ratio": med[a] / med[b],
+        f"{a}_cpu_s": med_cpu[a],
+        f"{b}_cpu_s": med_cpu[b],
+        "cpu_ratio": med_cpu[a] / med_cpu[b],
+        f"{a}_runs_s": times[a],
+        f"{b}_runs_s": times[b],
     }
+
+
+def compiled_reference(base: PVMDNN) -> PVMDNN:
+    """A copy of the reference network whose time step (Eq. (1)-(4)) runs under ``torch.compile``.
+
+    The rollout loop stays in Python; each step is one compiled graph (Inductor fuses the
+    elementwise terms, the convolutions stay library calls). Shapes are static, so each workload
+    compiles once, in its warm-up call.
+    """
+    net = copy.deepcopy(base)
+    net.impl = "reference"
+    net.step = torch.compile(net.step, dynamic=False)
+    return net
+
+
+def time_compiled(nets: dict, vision, motor, steps, window, iterations, repeats, warmup, device) -> dict:
+    """Reference against the compiled reference (``--compile``), and the compile time of each workload."""
+    out: dict = {"closed_loop_max_abs_diff": check_same(nets["reference"], nets["compiled"], vision, motor, steps)}
+    work = {
+        "train_epoch": lambda n: TrainEpoch(n, vision, motor, steps),
+        "ers_step_b1": lambda n: ERSStep(n, vision[:1], motor[:1], window, iterations),
+        "generate": lambda n: Generate(n, vision, motor, steps),
+    }
+    for key, make in work.items():
+        run = make(nets["compiled"])
+        t0 = time.perf_counter()
+        run()  # compiles
+        first = time.perf_counter() - t0
+        r = time_pair(lambda impl, make=make: make(nets[impl]), repeats, warmup, device, ("reference", "compiled"))
+        r["first_call_s"] = first
+        out[key] = r
+        print(f"  {key} compiled: {r['ratio']:.2f}x the reference (first call {first:.1f} s)", flush=True)
+    return out
 
 
 # ---------------------------------------------------------------------------- arithmetic
@@ -300,6 +337,9 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--no-rss", action="store_true", help="skip the peak-RSS child processes")
     ap.add_argument("--out", default="benchmarks/results.json")
     ap.add_argument(
+        "--compile", action="store_true", help="also time the reference with torch.compile on its time step"
+    )
+    ap.add_argument(
         "--allocator",
         choices=("keep", "default"),
         default="keep",
@@ -358,6 +398,10 @@ def main(argv: list[str] | None = None) -> dict:
         r["gflop"] = n / 1e9
         r["reference_gflops"], r["fast_gflops"] = n / r["reference_s"] / 1e9, n / r["fast_s"] / 1e9
     gemm = matmul_gflops(device)
+    compiled = None
+    if args.compile:
+        nets["compiled"] = compiled_reference(base)
+        compiled = time_compiled(nets, vision, motor, steps, window, iterations, repeats, args.warmup, device)
 
     rss = {
         impl: (None if args.no_rss or device.type != "cpu" else peak_rss(impl, tiny, args.threads)) for impl in IMPLS
@@ -381,7 +425,7 @@ def main(argv: list[str] | None = None) -> dict:
             "python": platform.python_version(),
             "machine": platform.machine(),
             "cpu_count": os.cpu_count(),
-            "torch_compile": "not used (no compile time)",
+            "torch_compile": "reference step compiled (compiled_reference)" if args.compile else "not used",
             "allocator": "keep_freed_memory" if allocator_tuned else "default",
         },
         "closed_loop_max_abs_diff": max_diff,
@@ -390,6 +434,8 @@ def main(argv: list[str] | None = None) -> dict:
         "matmul_1024_gflops": gemm,
         "peak_rss_mib": rss,
     }
+    if compiled is not None:
+        report["compiled_reference"] = compiled
     rows = [
         ("train_epoch", f"training epoch {batch}x{steps} (fwd+bwd+Adam)"),
         ("ers_step_b1", f"ERS time step, batch 1 (W={window}, {iterations} it)"),
@@ -413,6 +459,14 @@ def main(argv: list[str] | None = None) -> dict:
             f"{'peak RSS of a training epoch (MiB)':44s} "
             + " ".join(f"{v:11.0f} " if v is not None else f"{'n/a':>11s} " for v in (rss["reference"], rss["fast"]))
         )
+    if compiled is not None:
+        for key, r in compiled.items():
+            if key == "closed_loop_max_abs_diff":
+                continue
+            print(
+                f"{key + ', reference under torch.compile':44s} {r['reference_s'] * 1e3:10.1f}ms "
+                f"{r['compiled_s'] * 1e3:10.1f}ms {r['ratio']:7.2f}x (first call {r['first_call_s']:.1f} s)"
+            )
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(report, indent=2))

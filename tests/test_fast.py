@@ -305,6 +305,22 @@ def test_benchmark_smoke(tmp_path):
     assert data["matmul_1024_gflops"] > 0
 
 
+@pytest.mark.slow
+def test_benchmark_times_the_compiled_reference(tmp_path):
+    sys.path.insert(0, str(ROOT / "scripts"))
+    try:
+        import benchmark
+    finally:
+        sys.path.remove(str(ROOT / "scripts"))
+    out = tmp_path / "results.json"
+    benchmark.main(["--tiny", "--quick", "--warmup", "0", "--no-rss", "--compile", "--out", str(out)])
+    compiled = json.loads(out.read_text())["compiled_reference"]
+    assert compiled["closed_loop_max_abs_diff"] < 1e-4  # the compiled step computes the same equations
+    for key in ("train_epoch", "ers_step_b1", "generate"):
+        r = compiled[key]
+        assert r["reference_s"] > 0 and r["compiled_s"] > 0 and r["first_call_s"] > 0
+
+
 def test_deepcopied_network():
     """deepcopy of a network (as the benchmark does) keeps both implementations working."""
     net = make_net("tiny")
