@@ -3,7 +3,7 @@
 # configs/paper.yaml). ERS settings are cheaper than the paper.
 seed_everything: 0
 trainer:
-  max_epochs: 1200
+  max_epochs: 900                # about 18 minutes on the 2-core machine's Intel Xeon (docs/results.md)
   max_time: "00:00:20:00"        # stop after 20 minutes whatever the epoch (days:hours:minutes:seconds)
   accelerator: auto
   devices: 1
@@ -55,15 +55,15 @@ model:
     optimizer:
       class_path: torch.optim.Adam
       init_args:
-        lr: 0.005
-    lr_scheduler:                # cosine from 0.005 down to 0.0001 at the last epoch
+        lr: 0.0035             # batches of 4: 0.005 / √2
+    lr_scheduler:                # cosine from 0.0035 down to 0.0001 at the last epoch
       class_path: torch.optim.lr_scheduler.CosineAnnealingLR
-      init_args: {T_max: 1200, eta_min: 0.0001}
+      init_args: {T_max: 900, eta_min: 0.0001}
     image_log_every_n_epochs: 50
     motor_weight: 50.0           # w_P: E_P has 20 units a step against E_V's 3072 pixels (docs/results.md)
     intention_dropout: 0.2       # a fifth of the sequences start one pathway neutral: it must read the other
     teacher_forcing: 0.5         # inputs half target, half prediction at first: breaks E_P's plateau
-    teacher_forcing_epochs: 600  # ...falling to 0: pure closed loop, as in the paper, from epoch 600
+    teacher_forcing_epochs: 450  # ...falling to 0: pure closed loop, as in the paper, from epoch 450
     ers: {window: 10, iterations: 10, lr: 0.1}   # cheaper than the paper's W=30 / 50 iterations
     test_steps: null                             # every step of the 4 ERS test sequences
     recognition_layers:          # each modality's conditions are recognised on their pathway (docs/results.md)
@@ -75,4 +75,4 @@ data:
     data_dir: data
     length: 80
     seed: 0
-    batch_size: 8                # two Adam steps per epoch (the paper does not say)
+    batch_size: 4                # four Adam steps per epoch (the paper does not say; docs/results.md)

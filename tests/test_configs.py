@@ -47,9 +47,13 @@ def test_the_recall_overlay_keeps_quick_yaml_and_adds_its_aids():
         "motor": ["PF", "PM", "PS"],
     }
     assert model.ers.window == base.ers.window == 10
-    for key in ("motor_weight", "intention_dropout", "teacher_forcing", "recognition_layers", "optimizer"):
+    for key in ("motor_weight", "intention_dropout", "teacher_forcing", "recognition_layers"):
         assert model[key] == base[key], key
-    assert cli.config.trainer.max_epochs == quick.trainer.max_epochs
+    # the overlay pins the schedule its documented run had (quick.yaml's before it moved to batches of 4)
+    assert cli.config.trainer.max_epochs == model.lr_scheduler.init_args.T_max == 1200
+    assert model.optimizer.init_args.lr == 0.005 and model.teacher_forcing_epochs == 600
+    assert cli.config.data.init_args.batch_size == 8
+    assert quick.data.init_args.batch_size == 4 and quick.trainer.max_epochs == 900
     assert cli.config.trainer.logger.init_args.name == "recall"
 
 
