@@ -71,3 +71,14 @@ def test_a_bad_value_is_refused_with_the_key_named(capsys):
     with pytest.raises(SystemExit):
         ParseOnlyCLI(args=["--config", str(ROOT / "configs" / "tiny.yaml"), "--trainer.max_epochs", "many"])
     assert "max_epochs" in capsys.readouterr().err
+
+
+def test_the_1200_epoch_overlay_restores_the_earlier_schedule():
+    cli = ParseOnlyCLI(
+        args=["--config", str(ROOT / "configs" / "quick.yaml"), "--config", str(ROOT / "configs" / "quick_1200.yaml")]
+    )
+    model = cli.config.model.init_args
+    assert cli.config.trainer.max_epochs == model.lr_scheduler.init_args.T_max == 1200
+    assert model.optimizer.init_args.lr == 0.005 and model.teacher_forcing_epochs == 600
+    assert cli.config.data.init_args.batch_size == 8
+    assert model.motor_weight == 50.0 and model.intention_dropout == 0.2  # the rest is quick.yaml's
