@@ -23,10 +23,8 @@ def test_quick_config_losses_fall_and_ers_beats_entrainment(tmp_path):
             str(tmp_path / "data"),
             "--trainer.max_epochs",
             "150",
-            "--model.init_args.lr_scheduler.init_args.T_max",  # the cosine schedule ends with the run
-            "150",
-            "--model.init_args.teacher_forcing_epochs",  # pure closed loop for the last 50 epochs
-            "100",
+            "--model.init_args.teacher_forcing_epochs",  # pure closed loop for the last 100 epochs: until
+            "50",  # teacher forcing ends, entrainment is the better next-frame predictor
             "--model.init_args.ers.window",
             "10",
             "--model.init_args.ers.iterations",  # quick.yaml's W=10 / 10 iterations, on the first 60 steps
