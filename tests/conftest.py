@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import sys
 from pathlib import Path
@@ -19,6 +20,15 @@ torch.set_num_threads(1)
 from pvmdnn.codec import SoftmaxCodec  # noqa: E402
 from pvmdnn.config import ProprioceptivePathwayConfig, VisualPathwayConfig  # noqa: E402
 from pvmdnn.network import PVMDNN  # noqa: E402
+
+
+def load_script(name: str):
+    """scripts/<name>.py imported as a module (the scripts are not a package)."""
+    spec = importlib.util.spec_from_file_location(f"script_{name}", ROOT / "scripts" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
 
 TINY_VISUAL = VisualPathwayConfig(channels=(2, 2, 3), kernels=(3, 2, 3), strides=(1, 2, 1))
 TINY_PROPRIO = ProprioceptivePathwayConfig(units=(5, 4, 3))

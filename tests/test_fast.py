@@ -4,17 +4,14 @@ from __future__ import annotations
 
 import copy
 import json
-import sys
-from pathlib import Path
 
 import pytest
 import torch
+from conftest import load_script
 
 import pvmdnn.fast as fast
 from pvmdnn.config import ProprioceptivePathwayConfig, VisualPathwayConfig
 from pvmdnn.network import LAYERS, MODES, PVMDNN, State, context_activation, prediction_errors
-
-ROOT = Path(__file__).resolve().parents[1]
 
 CONFIGS = {
     # V_F 9x11 (odd: padded and masked blocks), V_M 4x5 (output_padding 1), s2 = 1
@@ -284,11 +281,7 @@ def test_weights_are_not_copied():
 
 
 def test_benchmark_smoke(tmp_path):
-    sys.path.insert(0, str(ROOT / "scripts"))
-    try:
-        import benchmark
-    finally:
-        sys.path.remove(str(ROOT / "scripts"))
+    benchmark = load_script("benchmark")
     out = tmp_path / "results.json"
     report = benchmark.main(["--tiny", "--quick", "--warmup", "0", "--out", str(out)])
     data = json.loads(out.read_text())
@@ -307,11 +300,7 @@ def test_benchmark_smoke(tmp_path):
 
 @pytest.mark.slow
 def test_benchmark_times_the_compiled_reference(tmp_path):
-    sys.path.insert(0, str(ROOT / "scripts"))
-    try:
-        import benchmark
-    finally:
-        sys.path.remove(str(ROOT / "scripts"))
+    benchmark = load_script("benchmark")
     out = tmp_path / "results.json"
     benchmark.main(["--tiny", "--quick", "--warmup", "0", "--no-rss", "--compile", "--out", str(out)])
     compiled = json.loads(out.read_text())["compiled_reference"]

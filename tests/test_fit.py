@@ -2,23 +2,15 @@
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import pytest
 import torch
-from conftest import ROOT, tiny_args
+from conftest import load_script, tiny_args
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from pvmdnn.evaluation import CONDITIONS, METRICS
 from pvmdnn.lightning_module import PVMDNNModule
-
-
-def load_fit_script():
-    spec = importlib.util.spec_from_file_location("fit_script", ROOT / "scripts" / "fit.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def events(log_dir) -> EventAccumulator:
@@ -32,7 +24,7 @@ def events(log_dir) -> EventAccumulator:
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory, tiny_data_dir):
     tmp = tmp_path_factory.mktemp("fit")
-    cli = load_fit_script().main(tiny_args(tmp, tiny_data_dir, "--trainer.max_epochs", "40"))
+    cli = load_script("fit").main(tiny_args(tmp, tiny_data_dir, "--trainer.max_epochs", "40"))
     return cli, tmp
 
 
@@ -93,7 +85,7 @@ def test_saved_config_is_reusable(tiny_run):
     cli, tmp = tiny_run
     saved = Path(cli.trainer.logger.log_dir) / "config.yaml"
     assert saved.is_file()
-    again = load_fit_script().main(["--config", str(saved), "--trainer.max_epochs", "1"])
+    again = load_script("fit").main(["--config", str(saved), "--trainer.max_epochs", "1"])
     assert again.trainer.current_epoch == 1
     assert again.trainer.logger.log_dir != cli.trainer.logger.log_dir  # a new version, nothing overwritten
 

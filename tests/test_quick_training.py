@@ -5,15 +5,13 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from conftest import ROOT
+from conftest import ROOT, load_script
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 
 @pytest.mark.slow
 def test_quick_config_losses_fall_and_ers_beats_entrainment(tmp_path):
-    from test_fit import load_fit_script
-
-    cli = load_fit_script().main(
+    cli = load_script("fit").main(
         [
             "--config",
             str(ROOT / "configs" / "quick.yaml"),
