@@ -6,8 +6,7 @@ import json
 from pathlib import Path
 
 import pytest
-from conftest import load_script as script
-from conftest import tiny_args
+from conftest import load_script, tiny_args
 from PIL import Image
 
 from pvmdnn.evaluation import CONDITIONS
@@ -16,12 +15,14 @@ from pvmdnn.evaluation import CONDITIONS
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory, tiny_data_dir) -> Path:
     tmp = tmp_path_factory.mktemp("scripts")
-    cli = script("fit").main(tiny_args(tmp, tiny_data_dir, "--trainer.max_epochs", "3", "--test_after_fit", "false"))
+    cli = load_script("fit").main(
+        tiny_args(tmp, tiny_data_dir, "--trainer.max_epochs", "3", "--test_after_fit", "false")
+    )
     return Path(cli.trainer.logger.log_dir)
 
 
 def test_test_script_prints_a_table_of_all_conditions(run_dir, capsys):
-    metrics = script("test").main(
+    metrics = load_script("test").main(
         ["--config", str(run_dir / "config.yaml"), "--ckpt_path", str(run_dir / "checkpoints" / "last.ckpt")]
     )
     out = capsys.readouterr().out
@@ -29,11 +30,11 @@ def test_test_script_prints_a_table_of_all_conditions(run_dir, capsys):
         assert condition in out
         assert f"test/{condition}/joint_rmse_deg" in metrics
     with pytest.raises(SystemExit, match="no such checkpoint"):
-        script("test").main(["--config", str(run_dir / "config.yaml"), "--ckpt_path", str(run_dir / "nope.ckpt")])
+        load_script("test").main(["--config", str(run_dir / "config.yaml"), "--ckpt_path", str(run_dir / "nope.ckpt")])
 
 
 def test_ers_script_writes_figures_and_a_gif(run_dir, tmp_path, capsys):
-    scores = script("ers").main(
+    scores = load_script("ers").main(
         [
             "--config",
             str(run_dir / "config.yaml"),
@@ -58,7 +59,7 @@ def test_ers_script_writes_figures_and_a_gif(run_dir, tmp_path, capsys):
 
 
 def test_report_script_writes_results_and_figures(run_dir, tmp_path):
-    script("report").main(
+    load_script("report").main(
         [
             "--run",
             str(run_dir),
