@@ -282,6 +282,65 @@ def recognition_scores(
     }
 
 
+def replay_scores(
+    train: dict[str, Tensor], test: dict[str, Tensor], steps: int | None = None
+) -> dict[str, dict[str, float]]:
+    """Two predictors that are *told* the true primitive of every test step: yardsticks, not models.
+
+    * ``replay``: the recorded training sequence of the step's primitive, played from the
+      segment's onset at the training tempo. This is what perfect recognition followed by a replay
+      of the learned primitive reaches: whatever error is left comes from the test sequences'
+      time warp (and noise), which only tracking the observed tempo removes.
+    * ``primitive_mean``: that training sequence's mean frame and mean joints, at every step of
+      its segment.
+
+    A segment is a run of one label in ``test["labels"]``. The run that starts the sequence (with
+    the home frame 0) maps test frame t of it to training frame t; a later run maps its first frame
+    to training frame 1 (training frame 0 is the home posture, which the previous segment ends in).
+    Frames past the training sequence's end repeat its last frame. Scored like Experiment 2's
+    conditions: frames 1..n (n = ``steps``, default L - 1), vision MSE per pixel, joint RMSE in
+    degrees against ``test["joints"]``.
+
+    Args:
+        train: ``vision`` (N, T+1, H, W) and ``joints`` (N, T+1, D) of the training primitives, in
+            the order the labels index.
+        test: ``vision`` (B, L, H, W), ``joints`` (B, L, D) and ``labels`` (B, L).
+        steps: Score the first ``steps`` predicted frames only, as Experiment 2 with ``steps``.
+
+    Returns:
+        ``{"replay": {...}, "primitive_mean": {...}}``, each with ``vision_mse`` and ``joint_rmse_deg``.
+
+    Raises:
+        ValueError: If a label is missing (< 0) or does not index a training sequence.
+    """
+    labels = test["labels"]
+    n_train, length = train["vision"].shape[:2]
+    if labels.min() < 0 or labels.max() >= n_train:
+        raise ValueError(
+            f"replay_scores needs the primitive label of every test step in 0..{n_train - 1}, got labels in "
+            f"{int(labels.min())}..{int(labels.max())}"
+        )
+    B, L = labels.shape
+    start = torch.ones_like(labels, dtype=torch.bool)
+    start[:, 1:] = labels[:, 1:] != labels[:, :-1]  # first step of each run
+    t = torch.arange(L, device=labels.device).expand(B, L)
+    onset = torch.cummax(torch.where(start, t, torch.zeros_like(t)), dim=1).values  # (B, L)
+    frame = (t - onset + (onset > 0).long()).clamp(max=length - 1)  # training frame of every test step
+    mean_v, mean_j = train["vision"].mean(1), train["joints"].mean(1)  # (N, H, W), (N, D)
+    predictors = {
+        "replay": (train["vision"][labels, frame], train["joints"][labels, frame]),
+        "primitive_mean": (mean_v[labels], mean_j[labels]),
+    }
+    n = L - 1 if steps is None else min(int(steps), L - 1)
+    out = {}
+    for name, (v, j) in predictors.items():  # (B, L, H, W), (B, L, D)
+        out[name] = {
+            "vision_mse": vision_mse(v[:, 1 : n + 1], test["vision"][:, 1 : n + 1]),
+            "joint_rmse_deg": float((j[:, 1 : n + 1] - test["joints"][:, 1 : n + 1]).pow(2).mean().sqrt()),
+        }
+    return out
+
+
 def _condition_scores(
     result: ERSResult, batch: dict[str, Tensor], codec: SoftmaxCodec, target: RecognitionTarget | None, skip: int
 ) -> dict[str, float]:

@@ -21,6 +21,7 @@ from pvmdnn.evaluation import (
     experiment2_scores,
     outside_inference_mode,
     recognition_targets,
+    replay_scores,
 )
 from pvmdnn.network import (
     FAST_LAYERS,
@@ -423,10 +424,12 @@ class PVMDNNModule(L.LightningModule):
 
     def on_test_start(self) -> None:
         self._recognition = None
+        self._replay_train = None
         dm = getattr(self.trainer, "datamodule", None)
         if dm is None or not hasattr(dm, "training_batch"):
             return  # no training sequences to recognise: recognition scores are NaN
         train = outside_inference_mode(dm.training_batch(), self.device)
+        self._replay_train = {k: train[k] for k in ("vision", "joints")}
         with torch.inference_mode(False):
             self._recognition = recognition_targets(
                 self.network, train, dm.sequence_info["gesture"], self.recognition_layers
@@ -435,8 +438,10 @@ class PVMDNNModule(L.LightningModule):
     def test_step(self, batch: dict[str, Tensor], batch_idx: int) -> None:
         """Experiment 2: ERS (visual / proprioceptive PE) and sensory entrainment on test sequences.
 
-        Logs ``test/<condition>/{vision_mse, joint_rmse_deg, recognition_acc, gesture_type_acc}``.
-        Runs with gradients even under Lightning's inference mode (inputs are cloned out of it).
+        Logs ``test/<condition>/{vision_mse, joint_rmse_deg, recognition_acc, gesture_type_acc}``,
+        and, where every step carries its primitive's label, the yardsticks of :func:`replay_scores`
+        as ``test/replay/...`` and ``test/primitive_mean/...``. Runs with gradients even under
+        Lightning's inference mode (inputs are cloned out of it).
         """
         batch = outside_inference_mode(batch)
         with torch.inference_mode(False):
@@ -449,6 +454,8 @@ class PVMDNNModule(L.LightningModule):
                 self.test_conditions,
                 self.test_steps,
             )
+        if self._replay_train is not None and bool((batch["labels"] >= 0).all()):
+            scores.update(replay_scores(self._replay_train, batch, self.test_steps))
         bs = batch["vision"].shape[0]
         for condition, metrics in scores.items():
             for name, value in metrics.items():

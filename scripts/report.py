@@ -37,6 +37,7 @@ from pvmdnn.evaluation import (  # noqa: E402
     recognition_scores,
     recognition_target,
     recognition_targets,
+    replay_scores,
     slow_layer_stats,
     swap_recovery,
 )
@@ -81,6 +82,29 @@ def swap_table(rec: dict) -> list[str]:
             "",
         ]
     return lines
+
+
+def replay_lines(r: dict, e2: dict) -> list[str]:
+    """The yardsticks of ``replay_scores``: what knowing the true primitive of every step gives."""
+    if "replay" not in r:
+        return []
+    rp, pm = r["replay"]["replay"], r["replay"]["primitive_mean"]
+    return [
+        "Yardsticks that are told the true primitive of every step (`replay_scores`, not models): *replay* plays",
+        "the recorded training sequence of that primitive from the segment's onset at the training tempo, which",
+        "is what perfect recognition without tracking the test sequences' time warp reaches; *primitive mean*",
+        "predicts its mean frame and mean joints (on the same steps as the table above):",
+        "",
+        "| yardstick | vision MSE | joint RMSE (deg) |",
+        "|---|---|---|",
+        f"| replay | {rp['vision_mse']:.4g} | {rp['joint_rmse_deg']:.3g} |",
+        f"| primitive mean | {pm['vision_mse']:.4g} | {pm['joint_rmse_deg']:.3g} |",
+        "",
+        "Half of the entrainment baselines' recall errors, against these: joints "
+        f"{e2['entrain_vision']['joint_rmse_deg'] / 2:.3g} (replay {rp['joint_rmse_deg']:.3g}), "
+        f"frames {e2['entrain_motor']['vision_mse'] / 2:.4g} (replay {rp['vision_mse']:.4g}).",
+        "",
+    ]
 
 
 def write_markdown(path: Path, r: dict, argv: list[str]) -> None:
@@ -179,6 +203,7 @@ def write_markdown(path: Path, r: dict, argv: list[str]) -> None:
         f"(vision MSE {e2['ers_motor']['vision_mse']:.4g} vs. {e2['entrain_motor']['vision_mse']:.4g} "
         "for proprioceptive entrainment).",
         "",
+        *replay_lines(r, e2),
         "![ERS vision](fig3_ers_vision.png)",
         "",
         "![ERS motor](fig3_ers_motor.png)",
@@ -264,6 +289,7 @@ def main(argv: list[str] | None = None) -> dict:
         net, codec, test, config, target, list(CONDITIONS), opts.steps, progress, record=("VS", "PS", "PF")
     )
     results["experiment2"] = scores
+    results["replay"] = replay_scores(train, test, opts.steps)
     results["recognition_layers"] = {c: list(target[c].reference.layers) for c in CONDITIONS}
     results["recognition_slow_layers"] = {
         c: recognition_scores(res[c], test["labels"], slow, config.window) for c in CONDITIONS

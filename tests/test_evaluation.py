@@ -14,6 +14,7 @@ from pvmdnn.evaluation import (
     experiment2_scores,
     generation_scores,
     recognition_targets,
+    replay_scores,
     slow_layer_stats,
     swap_recovery,
 )
@@ -134,3 +135,55 @@ def test_slow_layer_stats_see_a_saturated_slow_layer():
     dead = slow_layer_stats(rollout, start=3)
     assert dead["PS"]["mean_abs_u"] > 10 * alive["PS"]["mean_abs_u"]
     assert dead["PS"]["across_primitive_std"] < 0.1 * alive["PS"]["across_primitive_std"]
+
+
+def concatenated_test(train: dict[str, torch.Tensor], order: list[int]) -> dict[str, torch.Tensor]:
+    """A test sequence made the way the ERS test set is: home frame, then each primitive's frames 1..T."""
+    parts_v = [train["vision"][order[0], :1]] + [train["vision"][p, 1:] for p in order]
+    parts_j = [train["joints"][order[0], :1]] + [train["joints"][p, 1:] for p in order]
+    seg = train["vision"].shape[1] - 1
+    labels = torch.tensor([order[0]] + [p for p in order for _ in range(seg)])
+    return {"vision": torch.cat(parts_v)[None], "joints": torch.cat(parts_j)[None], "labels": labels[None]}
+
+
+def test_replay_scores_are_zero_on_the_training_primitives_replayed_at_their_tempo():
+    train = batch_of(3, 8)
+    test = concatenated_test(train, [2, 0, 1])
+    r = replay_scores(train, test)
+    assert r["replay"]["vision_mse"] == pytest.approx(0.0, abs=1e-12)
+    assert r["replay"]["joint_rmse_deg"] == pytest.approx(0.0, abs=1e-9)
+    # the primitive-mean predictor, by hand: each segment against its primitive's mean joints
+    j = test["joints"][0]
+    errors = [
+        j[1:8] - train["joints"][2].mean(0),
+        j[8:15] - train["joints"][0].mean(0),
+        j[15:] - train["joints"][1].mean(0),
+    ]
+    by_hand = torch.cat(errors).pow(2).mean().sqrt()
+    assert r["primitive_mean"]["joint_rmse_deg"] == pytest.approx(float(by_hand))
+    assert by_hand > 0
+
+
+def test_replay_scores_see_a_time_shift_that_the_labels_do_not_tell():
+    train = batch_of(3, 8)
+    test = concatenated_test(train, [1, 2])
+    late = dict(test)
+    late["joints"] = torch.cat([test["joints"][:, :1], test["joints"][:, :-1]], 1)  # everything one step late
+    late["vision"] = torch.cat([test["vision"][:, :1], test["vision"][:, :-1]], 1)
+    r = replay_scores(train, late)["replay"]
+    err = test["joints"][0, 1:] - late["joints"][0, 1:]
+    assert r["joint_rmse_deg"] == pytest.approx(float(err.pow(2).mean().sqrt()))
+    assert r["joint_rmse_deg"] > 0
+    first = replay_scores(train, late, steps=5)["replay"]  # frames 1..5 only
+    assert first["joint_rmse_deg"] == pytest.approx(float(err[:5].pow(2).mean().sqrt()))
+
+
+def test_replay_scores_need_a_label_for_every_step():
+    train = batch_of(3, 8)
+    test = concatenated_test(train, [0, 1])
+    test["labels"][0, 3] = -1
+    with pytest.raises(ValueError, match="label of every test step"):
+        replay_scores(train, test)
+    test["labels"][0, 3] = 3
+    with pytest.raises(ValueError, match="0..2"):
+        replay_scores(train, test)

@@ -100,6 +100,7 @@ def test_callbacks_and_trainer_test_log_their_tags(tiny_run):
     for condition in CONDITIONS:
         for metric in METRICS:
             expected |= {f"val/ers/{condition}/{metric}", f"test/{condition}/{metric}"}
+    expected |= {f"test/{p}/{m}" for p in ("replay", "primitive_mean") for m in ("vision_mse", "joint_rmse_deg")}
     assert expected <= scalars, sorted(expected - scalars)
     images = set(acc.Tags()["images"])
     assert {"val/gen/frames", "val/gen/joints", "val/pca/VS", "val/pca/PS"} <= images

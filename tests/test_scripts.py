@@ -77,6 +77,8 @@ def test_report_script_writes_results_and_figures(run_dir, tmp_path):
     )
     results = json.loads((tmp_path / "results.json").read_text())
     assert set(results["experiment2"]) == set(CONDITIONS)
+    assert set(results["replay"]) == {"replay", "primitive_mean"}
+    assert results["replay"]["replay"]["joint_rmse_deg"] >= 0
     assert results["experiment1"]["mean_frame_mse"] > 0
     assert {"vision_mse_visual_neutral", "joint_rmse_deg_proprio_neutral", "joint_rmse_deg_proprio_reset"} <= set(
         results["coupling"]
@@ -86,5 +88,6 @@ def test_report_script_writes_results_and_figures(run_dir, tmp_path):
     assert set(swap) == {"V", "P"} and len(swap["P"]["own"]["PF"]) == len(swap["P"]["steps"])
     md = (tmp_path / "results.md").read_text()
     assert "The proprioceptive pathway swapped at t =" in md
+    assert "| replay |" in md
     for fig in ("fig2b_joints.png", "fig2c_pca_VS.png", "fig3_ers_vision.png", "fig4_ers_vision.png"):
         assert fig in md and (tmp_path / fig).is_file()
