@@ -341,6 +341,43 @@ def replay_scores(
     return out
 
 
+def segment_index(labels: Tensor) -> Tensor:
+    """(B, L) labels -> (B, L) index of the segment (run of one label) each step belongs to: 0, 1, ..."""
+    change = torch.zeros_like(labels, dtype=torch.long)
+    change[:, 1:] = (labels[:, 1:] != labels[:, :-1]).long()
+    return change.cumsum(1)
+
+
+def scores_by_segment(result: ERSResult, batch: dict[str, Tensor], codec: SoftmaxCodec) -> dict[str, list[float]]:
+    """Vision MSE and joint RMSE of a condition on each segment of the test sequences separately.
+
+    Segment k is the k-th primitive of every test sequence (runs of one label in
+    ``batch["labels"]``), pooled over the sequences; a predicted frame t+1 belongs to the segment
+    of frame t+1. Shows how the predictions hold up over a long test sequence: the first segment
+    starts from the home posture, as every training primitive does; the later ones start from
+    the previous primitive's end, mid-run.
+
+    Returns:
+        ``{"vision_mse": [...], "joint_rmse_deg": [...]}``, one value per segment (NaN where a
+        segment has no scored step, e.g. with ``steps`` shorter than the sequences).
+    """
+    steps = result.vision.shape[1]
+    n = min(steps, batch["vision"].shape[1] - 1)
+    seg = segment_index(batch["labels"])[:, 1 : n + 1]  # (B, n)
+    err_v = (result.vision[:, :n] - batch["vision"][:, 1 : n + 1]).pow(2).flatten(2).mean(-1)  # (B, n)
+    err_j = (codec.decode(result.motor[:, :n].detach()) - batch["joints"][:, 1 : n + 1]).pow(2).mean(-1)
+    out: dict[str, list[float]] = {"vision_mse": [], "joint_rmse_deg": []}
+    for k in range(int(segment_index(batch["labels"]).max()) + 1):
+        m = seg == k
+        if not m.any():
+            out["vision_mse"].append(math.nan)
+            out["joint_rmse_deg"].append(math.nan)
+            continue
+        out["vision_mse"].append(float(err_v[m].mean()))
+        out["joint_rmse_deg"].append(float(err_j[m].mean().sqrt()))
+    return out
+
+
 def _condition_scores(
     result: ERSResult, batch: dict[str, Tensor], codec: SoftmaxCodec, target: RecognitionTarget | None, skip: int
 ) -> dict[str, float]:

@@ -38,6 +38,7 @@ from pvmdnn.evaluation import (  # noqa: E402
     recognition_target,
     recognition_targets,
     replay_scores,
+    scores_by_segment,
     slow_layer_stats,
     swap_recovery,
 )
@@ -105,6 +106,25 @@ def replay_lines(r: dict, e2: dict) -> list[str]:
         f"frames {e2['entrain_motor']['vision_mse'] / 2:.4g} (replay {rp['vision_mse']:.4g}).",
         "",
     ]
+
+
+def segment_lines(r: dict) -> list[str]:
+    """Each condition's errors on the 1st, 2nd, ... primitive of the test sequences (``scores_by_segment``)."""
+    if "by_segment" not in r:
+        return []
+    k = max(len(v["joint_rmse_deg"]) for v in r["by_segment"].values())
+    head = " | ".join(f"segment {i + 1}" for i in range(k))
+    lines = [
+        "The same errors on each primitive of the test sequences in turn (`scores_by_segment`; the first starts",
+        "from the home posture, as every training primitive does, the later ones mid-run), vision MSE / joint RMSE:",
+        "",
+        f"| condition | {head} |",
+        "|---|" + "---|" * k,
+    ]
+    for c, v in r["by_segment"].items():
+        cells = " | ".join(f"{a:.4g} / {b:.3g}" for a, b in zip(v["vision_mse"], v["joint_rmse_deg"]))
+        lines.append(f"| {c} | {cells} |")
+    return [*lines, ""]
 
 
 def write_markdown(path: Path, r: dict, argv: list[str]) -> None:
@@ -204,6 +224,7 @@ def write_markdown(path: Path, r: dict, argv: list[str]) -> None:
         "for proprioceptive entrainment).",
         "",
         *replay_lines(r, e2),
+        *segment_lines(r),
         "![ERS vision](fig3_ers_vision.png)",
         "",
         "![ERS motor](fig3_ers_motor.png)",
@@ -290,6 +311,7 @@ def main(argv: list[str] | None = None) -> dict:
     )
     results["experiment2"] = scores
     results["replay"] = replay_scores(train, test, opts.steps)
+    results["by_segment"] = {c: scores_by_segment(res[c], test, codec) for c in CONDITIONS}
     results["recognition_layers"] = {c: list(target[c].reference.layers) for c in CONDITIONS}
     results["recognition_slow_layers"] = {
         c: recognition_scores(res[c], test["labels"], slow, config.window) for c in CONDITIONS

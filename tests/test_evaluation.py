@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import pytest
 import torch
 from conftest import TINY_IMAGE, smooth_sequences, tiny_network
@@ -15,6 +17,8 @@ from pvmdnn.evaluation import (
     generation_scores,
     recognition_targets,
     replay_scores,
+    scores_by_segment,
+    segment_index,
     slow_layer_stats,
     swap_recovery,
 )
@@ -187,3 +191,24 @@ def test_replay_scores_need_a_label_for_every_step():
     test["labels"][0, 3] = 3
     with pytest.raises(ValueError, match="0..2"):
         replay_scores(train, test)
+
+
+def test_segment_index_counts_runs_of_one_label():
+    labels = torch.tensor([[4, 4, 4, 1, 1, 7], [0, 2, 2, 2, 2, 2]])
+    assert segment_index(labels).tolist() == [[0, 0, 0, 1, 1, 2], [0, 1, 1, 1, 1, 1]]
+
+
+def test_scores_by_segment_pool_each_primitive_of_the_sequences():
+    codec = SoftmaxCodec()
+    train = batch_of(2, 6)
+    test = concatenated_test(train, [1, 0])  # frames 0..10: segment 0 = frames 0..5, segment 1 = 6..10
+    test["motor"] = codec.encode(test["joints"])
+    vision = test["vision"][:, 1:].clone()
+    vision[:, 8:] += 0.5  # entry t predicts frame t+1: frames 9 and 10 (segment 1) off by 0.5
+    result = SimpleNamespace(vision=vision, motor=test["motor"][:, 1:])  # the two fields it reads
+    by = scores_by_segment(result, test, codec)
+    assert by["vision_mse"][0] == pytest.approx(0.0, abs=1e-12)
+    assert by["vision_mse"][1] == pytest.approx(0.25 * 2 / 5)  # 2 of segment 1's 5 frames
+    decoded = codec.decode(test["motor"][:, 1:])
+    err0 = (decoded[:, :5] - test["joints"][:, 1:6]).pow(2).mean().sqrt()  # frames 1..5
+    assert by["joint_rmse_deg"][0] == pytest.approx(float(err0), rel=1e-6)

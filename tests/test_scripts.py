@@ -89,5 +89,6 @@ def test_report_script_writes_results_and_figures(run_dir, tmp_path):
     md = (tmp_path / "results.md").read_text()
     assert "The proprioceptive pathway swapped at t =" in md
     assert "| replay |" in md
+    assert set(results["by_segment"]) == set(CONDITIONS) and "| ers_vision |" in md
     for fig in ("fig2b_joints.png", "fig2c_pca_VS.png", "fig3_ers_vision.png", "fig4_ers_vision.png"):
         assert fig in md and (tmp_path / fig).is_file()
