@@ -310,7 +310,8 @@ def main(argv: list[str] | None = None) -> dict:
         net, codec, test, config, target, list(CONDITIONS), opts.steps, progress, record=("VS", "PS", "PF")
     )
     results["experiment2"] = scores
-    results["replay"] = replay_scores(train, test, opts.steps)
+    if bool((test["labels"] >= 0).all()):  # the yardsticks need the primitive of every step
+        results["replay"] = replay_scores(train, test, opts.steps)
     results["by_segment"] = {c: scores_by_segment(res[c], test, codec) for c in CONDITIONS}
     results["recognition_layers"] = {c: list(target[c].reference.layers) for c in CONDITIONS}
     results["recognition_slow_layers"] = {
