@@ -81,7 +81,8 @@ class PVMDNNModule(L.LightningModule):
         lr_scheduler: Optional learning-rate schedule over the optimizer (YAML ``class_path``/``init_args``,
             e.g. ``torch.optim.lr_scheduler.CosineAnnealingLR``), stepped once per epoch. The paper uses none.
         image_log_every_n_epochs: Period of the target-vs-predicted image grid and joint figure.
-        ers: ERS settings of ``trainer.test`` (default: the paper's W=30, 50 iterations, lr 0.1).
+        ers: ERS settings of ``trainer.test`` (default: the paper's W=30, 50 iterations, lr 0.1); from
+            Python a mapping of :class:`~pvmdnn.ers.ERSConfig`'s fields is accepted too.
         test_conditions: Experiment 2 conditions that ``trainer.test`` scores (default all four:
             ``ers_vision``, ``ers_motor``, ``entrain_vision``, ``entrain_motor``).
         test_steps: ERS time steps per test sequence (default: the whole sequence).
@@ -181,6 +182,10 @@ class PVMDNNModule(L.LightningModule):
         self.optimizer_factory = optimizer
         self.lr_scheduler_factory = lr_scheduler
         self.image_log_every_n_epochs = image_log_every_n_epochs
+        if isinstance(ers, dict):  # e.g. PVMDNNModule(..., ers={"window": 10}) from Python
+            ers = ERSConfig(**ers)
+        if ers is not None and not isinstance(ers, ERSConfig):
+            raise TypeError(f"model.ers must be an ERSConfig or a mapping of its fields, got {type(ers).__name__}")
         self.ers_config = ers or ERSConfig()
         self.test_conditions = list(test_conditions or CONDITIONS)
         unknown = [c for c in self.test_conditions if c not in CONDITIONS]

@@ -278,3 +278,49 @@ def test_lr_scales_give_a_parameter_its_own_learning_rate_under_the_schedule():
 def test_lr_scales_are_checked(scales):
     with pytest.raises(ValueError, match="model.lr_scales"):
         make_module(lr_scales=scales)
+
+
+@pytest.mark.parametrize("labelled", [True, False])
+def test_trainer_test_logs_the_replay_yardsticks_only_where_every_step_is_labelled(tmp_path, labelled):
+    import lightning as L
+    import numpy as np
+
+    from datamodules import SequenceDataModule
+    from datamodules.sequences import save_sequences
+
+    vision, motor, joints = smooth_sequences(3, 6, TINY_IMAGE)
+    train = save_sequences(tmp_path / "train.npz", vision=vision, motor=motor, joints=joints)
+    order = [2, 0]  # one test sequence: the home frame, then primitives 2 and 0
+    test = {
+        "vision": np.concatenate([vision[2, :1], vision[2, 1:], vision[0, 1:]])[None],
+        "motor": np.concatenate([motor[2, :1], motor[2, 1:], motor[0, 1:]])[None],
+        "joints": np.concatenate([joints[2, :1], joints[2, 1:], joints[0, 1:]])[None],
+    }
+    if labelled:
+        test["labels"] = np.array([[order[0]] + [p for p in order for _ in range(5)]])
+    path = save_sequences(tmp_path / "test.npz", **test)
+    dm = SequenceDataModule(train_path=str(train), test_path=str(path))
+    module = make_module(ers={"window": 2, "iterations": 1}, test_steps=4)
+    trainer = L.Trainer(
+        inference_mode=False, logger=False, enable_checkpointing=False, enable_progress_bar=False, accelerator="cpu"
+    )
+    trainer.test(module, datamodule=dm, verbose=False)
+    metrics = trainer.callback_metrics
+    assert "test/ers_vision/joint_rmse_deg" in metrics
+    replay = {k for k in metrics if k.startswith(("test/replay/", "test/primitive_mean/"))}
+    if labelled:  # the test sequence is made of the training sequences at their tempo: replay is exact
+        assert replay == {
+            f"test/{p}/{m}" for p in ("replay", "primitive_mean") for m in ("vision_mse", "joint_rmse_deg")
+        }
+        assert float(metrics["test/replay/joint_rmse_deg"]) == pytest.approx(0.0, abs=1e-6)
+        assert float(metrics["test/primitive_mean/joint_rmse_deg"]) > 0
+    else:
+        assert replay == set()
+
+
+def test_ers_settings_can_be_given_as_a_mapping_and_are_checked():
+    assert make_module(ers={"window": 3, "iterations": 2}).ers_config.window == 3
+    with pytest.raises(ValueError, match="ers.window"):
+        make_module(ers={"window": 0})
+    with pytest.raises(TypeError, match="model.ers"):
+        make_module(ers=[10, 10])
