@@ -16,7 +16,15 @@ from torch import Tensor
 from pvmdnn.codec import SoftmaxCodec
 from pvmdnn.ers import ErrorRegression, ERSConfig, ERSResult, entrain
 from pvmdnn.network import LAYERS, PROPRIO_LAYERS, PVMDNN, SLOW_LAYERS, VISUAL_LAYERS, Rollout, swap_partners
-from pvmdnn.recognition import Reference, build_reference, gesture_accuracy, nearest_labels, segment_accuracy
+from pvmdnn.recognition import (
+    Reference,
+    build_reference,
+    gesture_accuracy,
+    nearest_labels,
+    segment_accuracy,
+    segment_index,
+    segment_offsets,
+)
 
 #: Experiment 2's four conditions: name -> (kind, modality).
 CONDITIONS: dict[str, tuple[str, str]] = {
@@ -320,12 +328,10 @@ def replay_scores(
             f"replay_scores needs the primitive label of every test step in 0..{n_train - 1}, got labels in "
             f"{int(labels.min())}..{int(labels.max())}"
         )
-    B, L = labels.shape
-    start = torch.ones_like(labels, dtype=torch.bool)
-    start[:, 1:] = labels[:, 1:] != labels[:, :-1]  # first step of each run
-    t = torch.arange(L, device=labels.device).expand(B, L)
-    onset = torch.cummax(torch.where(start, t, torch.zeros_like(t)), dim=1).values  # (B, L)
-    frame = (t - onset + (onset > 0).long()).clamp(max=length - 1)  # training frame of every test step
+    L = labels.shape[1]
+    offset = segment_offsets(labels)  # (B, L)
+    later = segment_index(labels) > 0  # segments after the one holding the home frame 0
+    frame = (offset + later.long()).clamp(max=length - 1)  # training frame of every test step
     mean_v, mean_j = train["vision"].mean(1), train["joints"].mean(1)  # (N, H, W), (N, D)
     predictors = {
         "replay": (train["vision"][labels, frame], train["joints"][labels, frame]),
@@ -339,13 +345,6 @@ def replay_scores(
             "joint_rmse_deg": float((j[:, 1 : n + 1] - test["joints"][:, 1 : n + 1]).pow(2).mean().sqrt()),
         }
     return out
-
-
-def segment_index(labels: Tensor) -> Tensor:
-    """(B, L) labels -> (B, L) index of the segment (run of one label) each step belongs to: 0, 1, ..."""
-    change = torch.zeros_like(labels, dtype=torch.long)
-    change[:, 1:] = (labels[:, 1:] != labels[:, :-1]).long()
-    return change.cumsum(1)
 
 
 def scores_by_segment(result: ERSResult, batch: dict[str, Tensor], codec: SoftmaxCodec) -> dict[str, list[float]]:
@@ -363,11 +362,12 @@ def scores_by_segment(result: ERSResult, batch: dict[str, Tensor], codec: Softma
     """
     steps = result.vision.shape[1]
     n = min(steps, batch["vision"].shape[1] - 1)
-    seg = segment_index(batch["labels"])[:, 1 : n + 1]  # (B, n)
+    index = segment_index(batch["labels"])  # (B, L)
+    seg = index[:, 1 : n + 1]  # (B, n)
     err_v = (result.vision[:, :n] - batch["vision"][:, 1 : n + 1]).pow(2).flatten(2).mean(-1)  # (B, n)
     err_j = (codec.decode(result.motor[:, :n].detach()) - batch["joints"][:, 1 : n + 1]).pow(2).mean(-1)
     out: dict[str, list[float]] = {"vision_mse": [], "joint_rmse_deg": []}
-    for k in range(int(segment_index(batch["labels"]).max()) + 1):
+    for k in range(int(index.max()) + 1):
         m = seg == k
         if not m.any():
             out["vision_mse"].append(math.nan)

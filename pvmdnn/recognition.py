@@ -167,6 +167,26 @@ def nearest_labels(reference: Reference, activations: dict[str, Tensor], chunk: 
     return reference.labels[nearest].view(b, t)
 
 
+def _segment_starts(true: Tensor) -> Tensor:
+    """(B, T) labels -> (B, T) bool, true at the first step of every segment (run of one label)."""
+    starts = torch.ones_like(true, dtype=torch.bool)
+    starts[:, 1:] = true[:, 1:] != true[:, :-1]
+    return starts
+
+
+def segment_index(true: Tensor) -> Tensor:
+    """(B, T) labels -> (B, T) index of the segment (run of one label) each step belongs to: 0, 1, ..."""
+    return _segment_starts(true).long().cumsum(1) - 1
+
+
+def segment_offsets(true: Tensor) -> Tensor:
+    """(B, T) labels -> (B, T) steps since the start of each step's segment (0 at its first step)."""
+    b, t = true.shape
+    time = torch.arange(t, device=true.device).expand(b, t)
+    segment_start = torch.where(_segment_starts(true), time, torch.zeros_like(time)).cummax(dim=1).values
+    return time - segment_start
+
+
 def scored_mask(true: Tensor, skip: int) -> Tensor:
     """Steps at least ``skip`` steps after the start of their true segment, (B, T) bool.
 
@@ -178,12 +198,7 @@ def scored_mask(true: Tensor, skip: int) -> Tensor:
         true = true.unsqueeze(0)
     if skip < 0:
         raise ValueError(f"skip must be >= 0, got {skip}")
-    b, t = true.shape
-    time = torch.arange(t, device=true.device).expand(b, t)
-    starts = torch.ones_like(true, dtype=torch.bool)
-    starts[:, 1:] = true[:, 1:] != true[:, :-1]
-    segment_start = torch.where(starts, time, torch.zeros_like(time)).cummax(dim=1).values
-    return (time - segment_start) >= skip
+    return segment_offsets(true) >= skip
 
 
 def segment_accuracy(pred: Tensor, true: Tensor, skip: int = 0) -> float:

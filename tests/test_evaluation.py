@@ -18,11 +18,11 @@ from pvmdnn.evaluation import (
     recognition_targets,
     replay_scores,
     scores_by_segment,
-    segment_index,
     slow_layer_stats,
     swap_recovery,
 )
 from pvmdnn.network import LAYERS, PROPRIO_LAYERS, VISUAL_LAYERS
+from pvmdnn.recognition import segment_index
 
 
 def batch_of(n: int = 3, length: int = 8) -> dict[str, torch.Tensor]:
