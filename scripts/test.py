@@ -30,7 +30,7 @@ def format_table(metrics: dict[str, float]) -> str:
 
 
 def main(args: list[str] | None = None) -> dict[str, float]:
-    cli = PVMDNNCLI(args=args)
+    cli = PVMDNNCLI(args=args, save_config_callback=None)  # scoring a checkpoint saves no config
     ckpt = cli.config.get("ckpt_path")
     if ckpt is None:
         raise SystemExit("scripts/test.py needs --ckpt_path (a checkpoint written by scripts/fit.py)")

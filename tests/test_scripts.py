@@ -33,6 +33,18 @@ def test_test_script_prints_a_table_of_all_conditions(run_dir, capsys):
         load_script("test").main(["--config", str(run_dir / "config.yaml"), "--ckpt_path", str(run_dir / "nope.ckpt")])
 
 
+def test_test_script_saves_no_config_and_can_be_rerun(run_dir, tmp_path, monkeypatch):
+    """Scoring a checkpoint writes nothing: without a logger Lightning would save config.yaml in the cwd
+    and refuse a second run there."""
+    monkeypatch.chdir(tmp_path)
+    args = ["--config", str(run_dir / "config.yaml"), "--ckpt_path", str(run_dir / "checkpoints" / "last.ckpt")]
+    args += ["--trainer.logger", "false", "--model.init_args.test_conditions", "[entrain_vision]"]
+    first = load_script("test").main(args)
+    second = load_script("test").main(args)
+    assert list(tmp_path.iterdir()) == []
+    assert first["test/entrain_vision/joint_rmse_deg"] == second["test/entrain_vision/joint_rmse_deg"]
+
+
 def test_ers_script_writes_figures_and_a_gif(run_dir, tmp_path, capsys):
     scores = load_script("ers").main(
         [
