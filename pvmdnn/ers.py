@@ -117,6 +117,13 @@ class ERSConfig:
             condition or a mapping modality -> list (``{"vision": [...], "motor": [...]}``; a
             modality left out optimises all six), so that one batch can run the two conditions
             with different layers.
+        unoptimised_start: Where the window of a layer that the condition does *not* optimise
+            starts: ``"carry"`` (default) warm-starts it from the previous step's trajectory,
+            like the optimised ones, so that layer runs on through the whole test sequence;
+            ``"neutral"`` restarts it from u = 0 at every window start s > 0, so the unobserved
+            pathway is regenerated inside each window from what the optimised layers hold,
+            through the lateral kernels (as a pathway started from neutral is in training with
+            ``intention_dropout``).
     """
 
     window: int = 30
@@ -130,6 +137,7 @@ class ERSConfig:
     window_start_activation: Literal["context", "tanh"] = "context"
     unobserved_first_input: Literal["prediction", "observation"] = "prediction"
     layers: tuple[str, ...] | dict[str, tuple[str, ...]] = LAYERS
+    unoptimised_start: Literal["carry", "neutral"] = "carry"
 
     def __post_init__(self) -> None:
         self.window = _integer_at_least("ers.window (W)", self.window, 1)
@@ -156,6 +164,8 @@ class ERSConfig:
             self.layers = {m: self._layer_list(f"ers.layers.{m}", x) for m, x in self.layers.items()}
         else:
             self.layers = self._layer_list("ers.layers", self.layers)
+        if self.unoptimised_start not in ("carry", "neutral"):
+            raise ValueError(f"ers.unoptimised_start must be 'carry' or 'neutral', got {self.unoptimised_start!r}")
         if self.unobserved_first_input not in ("prediction", "observation"):
             raise ValueError(
                 f"ers.unobserved_first_input must be 'prediction' or 'observation', got {self.unobserved_first_input!r}"
@@ -338,6 +348,17 @@ class ErrorRegression:
                 masks[k] = on.view(-1, *([1] * (params[k].dim() - 1)))
         return masks
 
+    def optimised_masks(self, w: Tensor, params: dict[str, Tensor]) -> dict[str, Tensor]:
+        """layer -> (B, 1, ...) 0/1: whether element b's condition optimises the layer, for every layer."""
+        cfg = self.config
+        names = [
+            "both" if a > 0 and b > 0 else "motor" if b > 0 else "vision" if a > 0 else "both" for a, b in w.tolist()
+        ]
+        return {
+            k: w.new_tensor([float(k in cfg.layers_for(m)) for m in names]).view(-1, *([1] * (x.dim() - 1)))
+            for k, x in params.items()
+        }
+
     def _window_state(self, u: dict[str, Tensor], start: int) -> State:
         """The window's initial State from U_s (see the module docstring for the activations)."""
         if start == 0 or self.config.window_start_activation == "tanh":
@@ -474,6 +495,12 @@ class ErrorRegression:
             k: x.detach().clone().requires_grad_(k in optimised) for k, x in net.neutral_initial_internal(batch).items()
         }
         grad_masks = self.layer_masks(w, params)
+        # Layers restarted from neutral at every window start (ERSConfig.unoptimised_start): (B, 1, ...) 0/1 to keep.
+        restart = (
+            {k: m for k, m in self.optimised_masks(w, params).items() if not bool(m.all())}
+            if cfg.unoptimised_start == "neutral"
+            else {}
+        )
         observed = (w > 0).view(batch, 2, 1, 1)  # [:, 0] masks (B, H, W) frames, [:, 1] (B, D, S) codes
         feed_prediction = cfg.unobserved_first_input == "prediction"
         first_v, first_m = vision[:, 0], motor[:, 0]  # inputs of the window's first step
@@ -491,6 +518,8 @@ class ErrorRegression:
                 with torch.no_grad():
                     for k, p in params.items():
                         p.copy_(prev.internal[k][:, 0])
+                        if k in restart:
+                            p.mul_(restart[k])  # u = 0 where the condition does not optimise k
                     first_v, first_m = vision[:, s], motor[:, s]
                     if feed_prediction:
                         first_v = torch.where(observed[:, 0], first_v, prev.vision[:, 0])

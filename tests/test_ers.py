@@ -239,6 +239,7 @@ def test_entrainment_uses_only_the_named_modality(trained, modality, external, c
         ({"motor_weight": math.inf}, "motor_weight"),
         ({"window_start_activation": "relu"}, "window_start_activation"),
         ({"unobserved_first_input": "zeros"}, "unobserved_first_input"),
+        ({"unoptimised_start": "zeros"}, "unoptimised_start"),
         ({"layers": ()}, "layers"),
         ({"layers": ("VS", "VX")}, "layers"),
         ({"layers": {"touch": ("VS",)}}, "layers"),
@@ -335,3 +336,30 @@ def test_per_condition_layers_in_one_batch_match_each_condition_alone(trained):
             torch.testing.assert_close(both.final_window_initial[k][i : i + 1], x, rtol=0, atol=1e-10)
     plain = ErrorRegression(net, small_config()).run(v[1:], m[1:], steps=7, modality="motor")
     assert not torch.allclose(both.motor[1:], plain.motor)  # the mapping did change the motor condition
+
+
+def test_unoptimised_layers_restart_from_neutral_at_every_window_start(trained):
+    net, vision, motor = trained
+    net = copy.deepcopy(net).double()
+    v, m = vision[:1].double().expand(2, -1, -1, -1), motor[:1].double().expand(2, -1, -1, -1)
+    layers = {"vision": ("VF", "VM", "VS"), "motor": ("PF", "PM", "PS")}
+    steps = 8  # W = 3: the window slides five times
+    carry = ErrorRegression(net, small_config(layers=layers)).run(v, m, steps=steps, modality=["vision", "motor"])
+    neutral = ErrorRegression(net, small_config(layers=layers, unoptimised_start="neutral")).run(
+        v, m, steps=steps, modality=["vision", "motor"]
+    )
+    pathways = (("VF", "VM", "VS"), ("PF", "PM", "PS"))
+    for i, (own, other) in enumerate((pathways, pathways[::-1])):
+        for k in other:  # the unobserved pathway's U_s: carried over by default, neutral with "neutral"
+            assert carry.final_window_initial[k][i].abs().sum() > 0, k
+            assert torch.equal(neutral.final_window_initial[k][i], torch.zeros_like(neutral.final_window_initial[k][i]))
+        for k in own:
+            assert neutral.final_window_initial[k][i].abs().sum() > 0, k
+    # Until the window first slides (t <= W) both start every layer from neutral and agree exactly.
+    torch.testing.assert_close(neutral.vision[:, :4], carry.vision[:, :4], rtol=0, atol=1e-12)
+    assert not torch.allclose(neutral.motor[:, 4:], carry.motor[:, 4:])
+    # Batched conditions stay independent with the restart too.
+    alone = ErrorRegression(net, small_config(layers=layers["motor"], unoptimised_start="neutral")).run(
+        v[1:], m[1:], steps=steps, modality="motor"
+    )
+    torch.testing.assert_close(neutral.vision[1:], alone.vision, rtol=0, atol=1e-10)
