@@ -120,9 +120,20 @@ class PVMDNNModule(L.LightningModule):
             *switch* primitives, following the other pathway through the lateral kernels, which is what ERS on
             one modality asks of the unobserved pathway when the observed primitive changes. A training aid;
             the paper: 0 (the default). Not combined with ``pathway_reset`` / ``fast_reset``.
-        aid_pathways: Which pathway ``intention_dropout``, ``pathway_reset``, ``fast_reset`` and
-            ``pathway_swap`` act on: ``"both"`` (each with equal chance, the default), ``"visual"`` or
-            ``"proprioceptive"`` (that one only, with the full probability). ``"visual"`` with
+        sequence_chain: Probability that a training batch is run as joined sequences: every sequence b is
+            followed by another sequence of the batch (its frames 1..L-1 appended; all primitives start and end
+            at the home posture, so the join is continuous, as in the ERS test sequences), and at the seam one
+            pathway, the visual or the proprioceptive one with equal chance, takes the appended sequence's
+            learned initial state while the other carries on from the first sequence's end and must switch
+            to the new primitive through the lateral kernels (:meth:`~pvmdnn.network.PVMDNN.rollout_chained`).
+            This trains what ERS on one modality asks of the unobserved pathway after the first primitive of
+            a test sequence, which a network trained on single primitives never meets: running on past the
+            training length and switching primitives from another primitive's end. A joined batch has twice
+            the steps, so its loss (a sum over time) and its cost are about twice a plain batch's. A training
+            aid; the paper: 0 (the default).
+        aid_pathways: Which pathway ``intention_dropout``, ``pathway_reset``, ``fast_reset``,
+            ``pathway_swap`` and ``sequence_chain`` act on: ``"both"`` (each with equal chance, the default),
+            ``"visual"`` or ``"proprioceptive"`` (that one only, with the full probability). ``"visual"`` with
             ``pathway_swap`` asks only V to follow P_S back to the ongoing primitive, the direction ERS
             on proprioception needs for recalling vision (docs/results.md reports what it gave).
         slow_state_penalty: λ of an activity penalty added to the training loss, λ Σ_t (mean_i (u_i^t)² of V_S +
@@ -165,6 +176,7 @@ class PVMDNNModule(L.LightningModule):
         pathway_reset: float = 0.0,
         fast_reset: float = 0.0,
         pathway_swap: float = 0.0,
+        sequence_chain: float = 0.0,
         aid_pathways: str = "both",
         slow_state_penalty: float = 0.0,
         lr_scales: dict[str, float] | None = None,
@@ -207,6 +219,7 @@ class PVMDNNModule(L.LightningModule):
             ("pathway_reset", pathway_reset),
             ("fast_reset", fast_reset),
             ("pathway_swap", pathway_swap),
+            ("sequence_chain", sequence_chain),
         ):
             if not 0.0 <= p <= 1.0:
                 raise ValueError(f"model.{key} must be in [0, 1], got {p}")
@@ -228,6 +241,7 @@ class PVMDNNModule(L.LightningModule):
             float(fast_reset),
         )
         self.pathway_swap = float(pathway_swap)
+        self.sequence_chain = float(sequence_chain)
         self.aid_pathways = aid_pathways
         names = dict(self.named_parameters())
         for name, scale in (lr_scales or {}).items():
@@ -292,6 +306,39 @@ class PVMDNNModule(L.LightningModule):
                 u0, steps, vision, motor, t_r, keep, record, teacher_forcing, source=source
             )
         return self.network.rollout(u0, steps, "closed", vision, motor, record, teacher_forcing=teacher_forcing)
+
+    def chained_loop(
+        self,
+        batch: dict[str, Tensor],
+        record: tuple[str, ...] | str = (),
+        teacher_forcing: float = 0.0,
+        intention_dropout: float = 0.0,
+    ) -> tuple[Rollout, Tensor, Tensor]:
+        """Closed loop over the batch's sequences joined in pairs (the ``sequence_chain`` aid, see the class).
+
+        Sequence b (B, L frames each) is followed by sequence b + k mod B (k drawn in 1..B-1, so never
+        itself): joined frames (B, 2L-1, ...), seam at step L-1, where one pathway per sequence (drawn as
+        by :meth:`drop_intentions` with p = 1 over ``aid_pathways``) takes the second sequence's learned u^0.
+
+        Returns:
+            (rollout of 2L-2 steps, visual targets (B, 2L-2, H, W), proprioceptive targets (B, 2L-2, D, S)).
+        """
+        self._check_batch(batch)
+        vision, motor, index = batch["vision"], batch["motor"], batch["idxd"]
+        batch_size, length = vision.shape[:2]
+        shift = int(torch.randint(1, batch_size, ()))
+        source = swap_partners(batch_size, shift, vision.device)
+        joined_v = torch.cat([vision, vision[source, 1:]], 1)  # (B, 2L-1, H, W)
+        joined_m = torch.cat([motor, motor[source, 1:]], 1)  # (B, 2L-1, D, S)
+        u0 = self.network.learned_initial_internal(index)
+        if intention_dropout > 0:
+            u0 = self.drop_intentions(u0, intention_dropout, pathways=self.aid_pathways)
+        keep = self.drop_intentions(u0, 1.0, return_masks=True, pathways=self.aid_pathways)
+        following = self.network.learned_initial_internal(index[source])
+        rollout = self.network.rollout_chained(
+            u0, following, joined_v, joined_m, length - 1, keep, record, teacher_forcing
+        )
+        return rollout, joined_v[:, 1:], joined_m[:, 1:]
 
     @staticmethod
     def drop_intentions(
@@ -364,18 +411,25 @@ class PVMDNNModule(L.LightningModule):
         fast_reset: float = 0.0,
         record: tuple[str, ...] = (),
         pathway_swap: float = 0.0,
+        sequence_chain: float = 0.0,
     ) -> tuple[Rollout, Tensor, Tensor]:
         """(rollout, mean E_V, mean E_P) of a batch in closed loop (with the training aids, if given)."""
-        rollout = self.closed_loop(
-            batch,
-            record=record,
-            teacher_forcing=teacher_forcing,
-            intention_dropout=intention_dropout,
-            pathway_reset=pathway_reset,
-            fast_reset=fast_reset,
-            pathway_swap=pathway_swap,
-        )
-        e_v, e_p = prediction_errors(rollout, batch["vision"][:, 1:], batch["motor"][:, 1:])
+        target_v, target_m = batch["vision"][:, 1:], batch["motor"][:, 1:]
+        if sequence_chain > 0 and batch["vision"].shape[0] >= 2 and float(torch.rand(())) < sequence_chain:
+            rollout, target_v, target_m = self.chained_loop(
+                batch, record=record, teacher_forcing=teacher_forcing, intention_dropout=intention_dropout
+            )
+        else:
+            rollout = self.closed_loop(
+                batch,
+                record=record,
+                teacher_forcing=teacher_forcing,
+                intention_dropout=intention_dropout,
+                pathway_reset=pathway_reset,
+                fast_reset=fast_reset,
+                pathway_swap=pathway_swap,
+            )
+        e_v, e_p = prediction_errors(rollout, target_v, target_m)
         return rollout, e_v.mean(), e_p.mean()
 
     def weighted_loss(self, e_v: Tensor, e_p: Tensor) -> Tensor:
@@ -402,6 +456,7 @@ class PVMDNNModule(L.LightningModule):
             fast_reset=self.fast_reset,
             record=SLOW_LAYERS if self.slow_state_penalty > 0 else (),
             pathway_swap=self.pathway_swap,
+            sequence_chain=self.sequence_chain,
         )
         self._check_finite("train", E_V=e_v, E_P=e_p)
         loss = self.weighted_loss(e_v, e_p)

@@ -501,9 +501,25 @@ class PVMDNN(nn.Module):
                 v_in = replaced(v_in, input_mask("VS", v_in))
             if "PS" in keep:
                 m_in = replaced(m_in, input_mask("PS", m_in))
-        v_ext = torch.cat([v_in.unsqueeze(1), vision[:, reset_step + 1 : steps]], 1)  # (B, T - t_r, H, W)
-        m_ext = torch.cat([m_in.unsqueeze(1), motor[:, reset_step + 1 : steps]], 1)  # (B, T - t_r, D, S)
-        second = self.rollout(State(u, v), steps - reset_step, "closed", v_ext, m_ext, record, teacher_forcing=beta)
+        return self._continue(first, State(u, v), v_in, m_in, steps, vision, motor, record, beta)
+
+    def _continue(
+        self,
+        first: Rollout,
+        state: State,
+        v_in: Tensor,
+        m_in: Tensor,
+        steps: int,
+        vision: Tensor,
+        motor: Tensor,
+        record: tuple[str, ...] | str,
+        beta: float,
+    ) -> Rollout:
+        """``first`` (t_r steps) continued in closed loop from ``state`` with first inputs ``v_in`` / ``m_in``."""
+        t_r = first.vision.shape[1]
+        v_ext = torch.cat([v_in.unsqueeze(1), vision[:, t_r + 1 : steps]], 1)  # (B, T - t_r, H, W)
+        m_ext = torch.cat([m_in.unsqueeze(1), motor[:, t_r + 1 : steps]], 1)  # (B, T - t_r, D, S)
+        second = self.rollout(state, steps - t_r, "closed", v_ext, m_ext, record, teacher_forcing=beta)
         return Rollout(
             vision=torch.cat([first.vision, second.vision], 1),
             motor=torch.cat([first.motor, second.motor], 1),
@@ -512,6 +528,65 @@ class PVMDNN(nn.Module):
             internal={k: torch.cat([x, second.internal[k]], 1) for k, x in first.internal.items()},
             final=second.final,
         )
+
+    def rollout_chained(
+        self,
+        initial: State | dict[str, Tensor],
+        following: State | dict[str, Tensor],
+        vision: Tensor,
+        motor: Tensor,
+        seam: int,
+        keep: dict[str, Tensor],
+        record: tuple[str, ...] | str = (),
+        teacher_forcing: float = 0.0,
+    ) -> Rollout:
+        """A closed-loop rollout over two sequences joined at step ``seam``, one pathway re-initialised there.
+
+        ``vision`` / ``motor`` hold the joined frames: the first sequence's 0..t_s (t_s = ``seam``), then the
+        second's from its frame 1 on (both start and end at the home posture, as the primitives do, so
+        frame t_s is the home frame of both). Steps 0..t_s-1 run from ``initial``. At t_s every layer whose
+        ``keep`` (B, 1, ...) is 0 takes the state of ``following`` (the second sequence's u^0, activations
+        tanh(u^0) as for any initial state), and the modality that pathway predicts (vision for V_S, motor
+        for P_S) is fed frame t_s of the data, as a sequence's first step is; the layers kept carry on
+        from the first sequence, fed their own prediction of frame t_s. Steps t_s..T-1 (T = frames - 1)
+        continue in closed loop; gradients flow through both parts. So the pathway carried over must switch to
+        the second primitive through the lateral kernels, as the unobserved pathway must at a primitive
+        change of an ERS test sequence.
+
+        Args:
+            initial: u^0 (or a :class:`State`) of the first sequences, layer -> (B, *shape).
+            following: u^0 (or a :class:`State`) of the sequences joined on.
+            vision: Joined frames (B, T + 1, H, W); only frames 0 and t_s are read unless ``teacher_forcing`` > 0.
+            motor: Joined softmax codes (B, T + 1, D, S).
+            seam: t_s, 1 <= t_s < T.
+            keep: layer -> 0/1 multiplier (B, 1, ...); missing layers are kept.
+            record: As in :meth:`rollout`.
+            teacher_forcing: β, as in :meth:`rollout`.
+        """
+        steps = vision.shape[1] - 1
+        if not 1 <= seam < steps:
+            raise ValueError(f"seam must be in [1, {steps - 1}] for {steps + 1} joined frames, got {seam}")
+        beta = float(teacher_forcing)
+        first = self.rollout(initial, seam, "closed", vision, motor, record, teacher_forcing=beta)
+        nxt = following if isinstance(following, State) else State.from_internal(following)
+
+        def joined(x: Tensor, y: Tensor, m: Tensor) -> Tensor:
+            return x * m + y * (1.0 - m)
+
+        u = {k: joined(x, nxt.u[k], keep[k]) if k in keep else x for k, x in first.final.u.items()}
+        v = {k: joined(x, nxt.v[k], keep[k]) if k in keep else x for k, x in first.final.v.items()}
+        v_in, m_in = first.vision[:, -1], first.motor[:, -1]  # predictions of frame t_s: (B, H, W), (B, D, S)
+        if beta > 0:
+            v_in = (1.0 - beta) * v_in + beta * vision[:, seam]
+            m_in = (1.0 - beta) * m_in + beta * motor[:, seam]
+        for layer, name in (("VS", "v"), ("PS", "m")):
+            if layer in keep:  # a re-initialised pathway starts from the data's frame t_s, as at t = 0
+                m = torch.as_tensor(keep[layer], dtype=v_in.dtype, device=v_in.device).reshape(-1, 1, 1)
+                if name == "v":
+                    v_in = joined(v_in, vision[:, seam], m)
+                else:
+                    m_in = joined(m_in, motor[:, seam], m)
+        return self._continue(first, State(u, v), v_in, m_in, steps, vision, motor, record, beta)
 
     def imagine(
         self,

@@ -150,7 +150,7 @@ def test_rollout_with_reset_restarts_exactly_the_masked_pathway_from_neutral_at_
     assert 8 < int(close["P"].sum()) < 32  # about half each
 
 
-@pytest.mark.parametrize("aid", ["pathway_reset", "pathway_swap"])
+@pytest.mark.parametrize("aid", ["pathway_reset", "pathway_swap", "sequence_chain"])
 def test_a_mid_sequence_reset_or_swap_trains_through_both_parts_as_the_reference_does(aid):
     batch = tiny_batch()
     grads = {}
@@ -205,6 +205,54 @@ def test_a_pathway_swap_moves_one_pathway_to_another_sequence_and_the_other_path
     assert not torch.allclose(out.activations["PS"][:, t_r], plain.activations["PS"][:, t_r])
 
 
+def test_a_chained_rollout_reinitialised_at_the_seam_runs_the_following_sequence_exactly():
+    module, first, second = make_module(), tiny_batch(n=4), tiny_batch(n=4)
+    net, seam = module.network, first["vision"].shape[1] - 1
+    second = {k: x.roll(1, 0) for k, x in second.items()}  # a different primitive follows each sequence
+    # joined frames whose seam frame is the following sequence's frame 0 (the home frame, for primitives)
+    vision = torch.cat([first["vision"][:, :seam], second["vision"]], 1)
+    motor = torch.cat([first["motor"][:, :seam], second["motor"]], 1)
+    u0, u_next = net.learned_initial_internal(first["idxd"]), net.learned_initial_internal(second["idxd"])
+    ones = {k: torch.ones(4, *([1] * (x.dim() - 1))) for k, x in u0.items()}
+    fresh = net.rollout_chained(u0, u_next, vision, motor, seam, {k: m * 0 for k, m in ones.items()}, "all")
+    plain_first = net.rollout(u0, seam, "closed", first["vision"], first["motor"], "all")
+    plain_next = net.rollout(u_next, second["vision"].shape[1] - 1, "closed", second["vision"], second["motor"], "all")
+    assert fresh.vision.shape[1] == vision.shape[1] - 1
+    torch.testing.assert_close(fresh.vision[:, :seam], plain_first.vision)
+    torch.testing.assert_close(fresh.vision[:, seam:], plain_next.vision)
+    torch.testing.assert_close(fresh.motor_log[:, seam:], plain_next.motor_log)
+    # nothing re-initialised: one uninterrupted closed loop over the joined frames
+    kept = net.rollout_chained(u0, u_next, vision, motor, seam, ones, "all")
+    plain = net.rollout(u0, vision.shape[1] - 1, "closed", vision, motor, "all")
+    torch.testing.assert_close(kept.vision, plain.vision)
+    torch.testing.assert_close(kept.motor_log, plain.motor_log)
+    # only the visual pathway re-initialised: V_F's first step after the seam is the following sequence's
+    # (it reads V_M and its input frame, not P_S), while the proprioceptive pathway carries on
+    v_only = {k: m if k in PROPRIO_LAYERS else m * 0 for k, m in ones.items()}
+    mixed = net.rollout_chained(u0, u_next, vision, motor, seam, v_only, "all")
+    torch.testing.assert_close(mixed.activations["VF"][:, seam], plain_next.activations["VF"][:, 0])
+    torch.testing.assert_close(mixed.activations["PF"][:, seam], plain.activations["PF"][:, seam])
+    with pytest.raises(ValueError, match="seam must be in"):
+        net.rollout_chained(u0, u_next, vision, motor, vision.shape[1] - 1, ones)
+
+
+def test_sequence_chain_trains_on_joined_pairs_of_the_batch():
+    module, batch = make_module(sequence_chain=1.0), tiny_batch(n=4)
+    length = batch["vision"].shape[1]
+    torch.manual_seed(3)
+    rollout, target_v, target_m = module.chained_loop(batch)
+    assert rollout.vision.shape[1] == target_v.shape[1] == target_m.shape[1] == 2 * length - 2
+    torch.testing.assert_close(target_v[:, : length - 1], batch["vision"][:, 1:])
+    tails = target_v[:, length - 1 :]  # the appended sequence's frames 1..L-1: another sequence of the batch
+    partner = [[torch.equal(tails[b], batch["vision"][c, 1:]) for c in range(4)] for b in range(4)]
+    assert all(sum(row) == 1 and not row[b] for b, row in enumerate(partner))
+    torch.manual_seed(3)
+    _, e_v, _ = module.losses(batch, sequence_chain=1.0)
+    plain = module.losses(batch)[1]
+    assert float(e_v.detach()) > float(plain.detach())  # summed over twice the steps
+    assert make_module().sequence_chain == 0.0
+
+
 def test_pathway_swap_is_not_combined_with_resets():
     with pytest.raises(ValueError, match="model.pathway_swap .* cannot be combined"):
         make_module(pathway_swap=0.2, pathway_reset=0.2)
@@ -225,6 +273,7 @@ def test_rollout_with_reset_checks_the_reset_step():
         ("pathway_reset", 2.0),
         ("fast_reset", -1.0),
         ("pathway_swap", 1.5),
+        ("sequence_chain", -0.5),
         ("slow_state_penalty", -1.0),
     ],
 )
