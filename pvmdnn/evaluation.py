@@ -378,6 +378,50 @@ def scores_by_segment(result: ERSResult, batch: dict[str, Tensor], codec: Softma
     return out
 
 
+def segment_start_scores(
+    network: PVMDNN,
+    codec: SoftmaxCodec,
+    batch: dict[str, Tensor],
+    config: ERSConfig,
+    conditions: Sequence[str] = tuple(CONDITIONS),
+    progress=None,
+) -> list[dict[str, dict[str, float]]]:
+    """Each later primitive of the test sequences scored as if the sequence started there, from neutral states.
+
+    For segment k >= 1 (the (k+1)-th primitive, a run of one label in ``batch["labels"]``) every test
+    sequence is cut to begin at the frame before the segment's first one: the home frame that ends the
+    previous primitive, where every training primitive starts. Each condition then runs from neutral
+    states over that segment only (its shortest length across the sequences), as on a fresh test
+    sequence. Set beside :func:`scores_by_segment` of the whole run, this separates what a condition
+    loses by running on from earlier primitives (states carried past the training length, a switch
+    of primitive) from what it loses on the primitive itself.
+
+    Args:
+        network, codec, config, conditions, progress: As in :func:`experiment2_scores`.
+        batch: ``vision``, ``motor``, ``joints`` and ``labels`` (B, L, ...) of the test sequences.
+
+    Returns:
+        One entry per segment k = 1..K-1: condition -> ``{"vision_mse", "joint_rmse_deg"}``.
+    """
+    index = segment_index(batch["labels"])  # (B, L)
+    length = index.shape[1]
+    out = []
+    for k in range(1, int(index.max()) + 1):
+        here = index == k  # (B, L)
+        if not bool(here.any(1).all()):
+            raise ValueError(f"segment_start_scores: not every test sequence has a segment {k + 1}")
+        starts = [int(here[b].nonzero()[0]) - 1 for b in range(index.shape[0])]
+        n = int(here.sum(1).min())
+        cut = {
+            key: torch.stack([x[b, s : s + n + 1] for b, s in enumerate(starts)])
+            for key, x in batch.items()
+            if x.dim() >= 2 and x.shape[1] == length
+        }  # (B, n + 1, ...)
+        scores, _ = experiment2_scores(network, codec, cut, config, None, conditions, n, progress)
+        out.append({c: {m: v[m] for m in ("vision_mse", "joint_rmse_deg")} for c, v in scores.items()})
+    return out
+
+
 def _condition_scores(
     result: ERSResult, batch: dict[str, Tensor], codec: SoftmaxCodec, target: RecognitionTarget | None, skip: int
 ) -> dict[str, float]:

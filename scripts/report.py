@@ -14,6 +14,7 @@ scores, Fig. 3 and Fig. 4 analogues. Every number is written to ``<out>/results.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -28,7 +29,6 @@ import torch  # noqa: E402
 from callbacks.initial_state_pca import initial_state_pca, pca_figure  # noqa: E402
 from pvmdnn.checkpointing import load_weights  # noqa: E402
 from pvmdnn.cli import PVMDNNCLI  # noqa: E402
-from pvmdnn.ers import ERSConfig  # noqa: E402
 from pvmdnn.evaluation import (  # noqa: E402
     CONDITIONS,
     coupling_scores,
@@ -39,6 +39,7 @@ from pvmdnn.evaluation import (  # noqa: E402
     recognition_targets,
     replay_scores,
     scores_by_segment,
+    segment_start_scores,
     slow_layer_stats,
     swap_recovery,
 )
@@ -124,6 +125,33 @@ def segment_lines(r: dict) -> list[str]:
     for c, v in r["by_segment"].items():
         cells = " | ".join(f"{a:.4g} / {b:.3g}" for a, b in zip(v["vision_mse"], v["joint_rmse_deg"]))
         lines.append(f"| {c} | {cells} |")
+    return [*lines, ""]
+
+
+def segment_start_lines(r: dict) -> list[str]:
+    """The later primitives run as fresh test sequences (``segment_start_scores``), beside the whole run's."""
+    if "segment_starts" not in r:
+        return []
+    k = len(r["segment_starts"])
+    head = " | ".join(f"segment {i + 2}" for i in range(k))
+    lines = [
+        "Each later primitive run as a test sequence of its own, from neutral states at the home frame that",
+        "starts it (`segment_start_scores`, `--segment_starts`), against the same primitive inside the whole run",
+        "(the table above), joint RMSE / vision MSE:",
+        "",
+        f"| condition | {head} |",
+        "|---|" + "---|" * k,
+    ]
+    for c in r["segment_starts"][0]:
+        fresh = [s[c] for s in r["segment_starts"]]
+        run = r.get("by_segment", {}).get(c)
+        cells = []
+        for i, f in enumerate(fresh):
+            cell = f"{f['joint_rmse_deg']:.3g}° / {f['vision_mse']:.4g} fresh"
+            if run is not None and i + 1 < len(run["joint_rmse_deg"]):
+                cell += f" ({run['joint_rmse_deg'][i + 1]:.3g}° / {run['vision_mse'][i + 1]:.4g} in the run)"
+            cells.append(cell)
+        lines.append(f"| {c} | {' | '.join(cells)} |")
     return [*lines, ""]
 
 
@@ -225,6 +253,7 @@ def write_markdown(path: Path, r: dict, argv: list[str]) -> None:
         "",
         *replay_lines(r, e2),
         *segment_lines(r),
+        *segment_start_lines(r),
         "![ERS vision](fig3_ers_vision.png)",
         "",
         "![ERS motor](fig3_ers_motor.png)",
@@ -245,6 +274,11 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--lr", type=float, default=0.1)
     p.add_argument("--steps", type=int, default=None, help="ERS steps per test sequence (default: all)")
     p.add_argument("--fit_seconds", type=float, default=None, help="wall time of the fit, for the report")
+    p.add_argument(
+        "--segment_starts",
+        action="store_true",
+        help="also run each later primitive of the test sequences as a fresh sequence (costs about 3/4 more ERS)",
+    )
     opts = p.parse_args(argv)
     run = Path(opts.run)
     ckpt = find_checkpoint(run, opts.ckpt)
@@ -296,8 +330,8 @@ def main(argv: list[str] | None = None) -> dict:
     # ---------------------------------------------------------------- Experiment 2
     dm.setup("test")
     test = next(iter(dm.test_dataloader()))
-    # The run's own ERS layers and recognition layers; window, iterations and lr from the command line.
-    config = ERSConfig(window=opts.window, iterations=opts.iterations, lr=opts.lr, layers=model.ers_config.layers)
+    # The run's own ERS settings and recognition layers; window, iterations and lr from the command line.
+    config = dataclasses.replace(model.ers_config, window=opts.window, iterations=opts.iterations, lr=opts.lr)
     target = recognition_targets(net, train, info["gesture"], model.recognition_layers)
     slow = recognition_target(net, train, info["gesture"], SLOW_LAYERS)
     start = time.perf_counter()
@@ -313,6 +347,9 @@ def main(argv: list[str] | None = None) -> dict:
     if bool((test["labels"] >= 0).all()):  # the yardsticks need the primitive of every step
         results["replay"] = replay_scores(train, test, opts.steps)
     results["by_segment"] = {c: scores_by_segment(res[c], test, codec) for c in CONDITIONS}
+    if opts.segment_starts:
+        print("each later primitive as a fresh test sequence:", flush=True)
+        results["segment_starts"] = segment_start_scores(net, codec, test, config, list(CONDITIONS))
     results["recognition_layers"] = {c: list(target[c].reference.layers) for c in CONDITIONS}
     results["recognition_slow_layers"] = {
         c: recognition_scores(res[c], test["labels"], slow, config.window) for c in CONDITIONS
@@ -322,6 +359,7 @@ def main(argv: list[str] | None = None) -> dict:
         "iterations": config.iterations,
         "lr": config.lr,
         "layers": config.layers if isinstance(config.layers, dict) else list(config.layers),
+        "unoptimised_start": config.unoptimised_start,
         "steps": opts.steps,
         "seconds": time.perf_counter() - start,
         "test_sequences": int(test["vision"].shape[0]),

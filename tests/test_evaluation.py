@@ -9,7 +9,7 @@ import torch
 from conftest import TINY_IMAGE, smooth_sequences, tiny_network
 
 from pvmdnn.codec import SoftmaxCodec
-from pvmdnn.ers import ERSConfig
+from pvmdnn.ers import ERSConfig, entrain
 from pvmdnn.evaluation import (
     CONDITIONS,
     coupling_scores,
@@ -18,6 +18,7 @@ from pvmdnn.evaluation import (
     recognition_targets,
     replay_scores,
     scores_by_segment,
+    segment_start_scores,
     slow_layer_stats,
     swap_recovery,
 )
@@ -212,3 +213,28 @@ def test_scores_by_segment_pool_each_primitive_of_the_sequences():
     decoded = codec.decode(test["motor"][:, 1:])
     err0 = (decoded[:, :5] - test["joints"][:, 1:6]).pow(2).mean().sqrt()  # frames 1..5
     assert by["joint_rmse_deg"][0] == pytest.approx(float(err0), rel=1e-6)
+
+
+def test_segment_start_scores_run_each_later_primitive_as_a_fresh_sequence():
+    torch.manual_seed(0)
+    net, codec = tiny_network().double(), SoftmaxCodec()
+    train = batch_of(3, 6)
+    test = concatenated_test(train, [2, 0, 1])  # frames 0..15: segments 0..5, 6..10, 11..15
+    test["motor"] = codec.encode(test["joints"])
+    config = ERSConfig(window=2, iterations=2)
+    scores = segment_start_scores(net, codec, test, config, ["entrain_vision", "ers_vision"])
+    assert len(scores) == 2 and set(scores[0]) == {"entrain_vision", "ers_vision"}
+    for k, first in ((1, 5), (2, 10)):  # segment k starts after frame `first`, its previous primitive's last
+        v, m, j = (test[key][:, first : first + 6] for key in ("vision", "motor", "joints"))  # (1, 6, ...)
+        fresh = entrain(net, v, m, "vision", steps=5)  # from neutral states, as a test sequence of its own
+        by_hand = (codec.decode(fresh.motor) - j[:, 1:]).pow(2).mean().sqrt()
+        assert scores[k - 1]["entrain_vision"]["joint_rmse_deg"] == pytest.approx(float(by_hand))
+        assert scores[k - 1]["entrain_vision"]["vision_mse"] == pytest.approx(
+            float((fresh.vision - v[:, 1:]).pow(2).mean())
+        )
+    within = scores_by_segment(entrain(net, test["vision"], test["motor"], "vision", steps=15), test, codec)
+    assert within["joint_rmse_deg"][2] != pytest.approx(scores[1]["entrain_vision"]["joint_rmse_deg"])  # carried on
+    two = {k: torch.cat([x, x]) for k, x in test.items()}  # two test sequences...
+    two["labels"][1, 11:] = 0  # ...the second of two primitives only (its last two segments merge)
+    with pytest.raises(ValueError, match="segment 3"):
+        segment_start_scores(net, codec, two, config)

@@ -85,6 +85,7 @@ def test_report_script_writes_results_and_figures(run_dir, tmp_path):
             "2",
             "--steps",
             "10",
+            "--segment_starts",
         ]
     )
     results = json.loads((tmp_path / "results.json").read_text())
@@ -102,5 +103,8 @@ def test_report_script_writes_results_and_figures(run_dir, tmp_path):
     assert "The proprioceptive pathway swapped at t =" in md
     assert "| replay |" in md
     assert set(results["by_segment"]) == set(CONDITIONS) and "| ers_vision |" in md
+    segments = len(results["by_segment"]["ers_vision"]["joint_rmse_deg"])
+    assert segments >= 2 and len(results["segment_starts"]) == segments - 1
+    assert set(results["segment_starts"][0]) == set(CONDITIONS) and " fresh" in md
     for fig in ("fig2b_joints.png", "fig2c_pca_VS.png", "fig3_ers_vision.png", "fig4_ers_vision.png"):
         assert fig in md and (tmp_path / fig).is_file()
