@@ -57,6 +57,30 @@ def test_the_recall_overlay_keeps_quick_yaml_and_adds_its_aids():
     assert cli.config.trainer.logger.init_args.name == "recall"
 
 
+def test_the_recall_from_vision_overlay_changes_only_its_recipe():
+    quick = ParseOnlyCLI(args=["--config", str(ROOT / "configs" / "quick.yaml")]).config
+    cli = ParseOnlyCLI(
+        args=[
+            "--config",
+            str(ROOT / "configs" / "quick.yaml"),
+            "--config",
+            str(ROOT / "configs" / "recall_vision.yaml"),
+        ]
+    ).config
+    model, base = cli.model.init_args, quick.model.init_args
+    assert model.pathway_swap == 0.5 and model.aid_pathways == "proprioceptive" and model.slow_state_penalty == 0.01
+    assert list(model.proprio.tau) == [2.0, 4.0, 16.0] and list(model.proprio.units) == list(base.proprio.units)
+    assert {k: list(v) for k, v in model.ers.layers.items()} == {
+        "vision": ["VF", "VM", "VS"],
+        "motor": ["PF", "PM", "PS"],
+    }
+    changed = {"proprio", "pathway_swap", "aid_pathways", "slow_state_penalty", "ers"}
+    for key in set(vars(base)) - changed:
+        assert model[key] == base[key], key
+    assert cli.trainer.max_epochs == quick.trainer.max_epochs and cli.data == quick.data
+    assert cli.trainer.logger.init_args.name == "recall_vision"
+
+
 @pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.name)
 def test_config_parses(path):
     base = ["--config", str(ROOT / "configs" / "paper.yaml")] if is_overlay(path) else []

@@ -1,0 +1,24 @@
+# Overlay: quick.yaml's training plus the recipe that recalls the joints from vision under ERS
+# (docs/results.md, "Recall from vision: swapping only the proprioceptive pathway"):
+#   python scripts/fit.py --config configs/quick.yaml --config configs/recall_vision.yaml
+trainer:
+  max_time: "00:00:40:00"        # the same 900 epochs as quick.yaml; the aids cost a little more per epoch
+  logger:
+    class_path: lightning.pytorch.loggers.TensorBoardLogger
+    init_args:
+      save_dir: runs
+      name: recall_vision
+model:
+  class_path: pvmdnn.lightning_module.PVMDNNModule
+  init_args:
+    proprio:
+      units: [30, 20, 10]
+      tau: [2.0, 4.0, 16.0]      # P_S τ = 16, not Table 1's 8: a slow layer that holds its own state against V_S
+    pathway_swap: 0.5            # half the sequences have their proprioceptive pathway swapped mid-sequence...
+    aid_pathways: proprioceptive # ...(only that one), so it must learn to follow V_S to the sequence's primitive
+    slow_state_penalty: 0.01     # keeps P_S out of the tanh's flat tails (it saturates without it)
+    ers:                         # make fit's cheap settings; each modality's ERS updates its own pathway only
+      window: 10
+      iterations: 10
+      lr: 0.1
+      layers: {vision: [VF, VM, VS], motor: [PF, PM, PS]}
