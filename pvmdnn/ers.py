@@ -332,24 +332,20 @@ class ErrorRegression:
     def layer_masks(self, w: Tensor, params: dict[str, Tensor]) -> dict[str, Tensor]:
         """layer -> (B, 1, ...) 0/1: whether element b's condition optimises the layer (see ``ERSConfig.layers``).
 
-        An element's condition follows from its (w_V, w_P): vision only, proprioception only, or both.
-        Empty when one list of layers serves every condition.
+        Only the optimised layers that some element does not optimise; empty when one list of layers
+        serves every condition.
         """
         cfg = self.config
         if not isinstance(cfg.layers, dict):
             return {}
-        names = [
-            "both" if a > 0 and b > 0 else "motor" if b > 0 else "vision" if a > 0 else "both" for a, b in w.tolist()
-        ]
-        masks = {}
-        for k in cfg.optimised_layers:
-            on = w.new_tensor([float(k in cfg.layers_for(m)) for m in names])  # (B,)
-            if not bool(on.all()):
-                masks[k] = on.view(-1, *([1] * (params[k].dim() - 1)))
-        return masks
+        optimised = set(cfg.optimised_layers)
+        return {k: m for k, m in self.optimised_masks(w, params).items() if k in optimised and not bool(m.all())}
 
     def optimised_masks(self, w: Tensor, params: dict[str, Tensor]) -> dict[str, Tensor]:
-        """layer -> (B, 1, ...) 0/1: whether element b's condition optimises the layer, for every layer."""
+        """layer -> (B, 1, ...) 0/1: whether element b's condition optimises the layer, for every layer.
+
+        An element's condition follows from its (w_V, w_P): vision only, proprioception only, or both.
+        """
         cfg = self.config
         names = [
             "both" if a > 0 and b > 0 else "motor" if b > 0 else "vision" if a > 0 else "both" for a, b in w.tolist()

@@ -579,13 +579,11 @@ class PVMDNN(nn.Module):
         if beta > 0:
             v_in = (1.0 - beta) * v_in + beta * vision[:, seam]
             m_in = (1.0 - beta) * m_in + beta * motor[:, seam]
-        for layer, name in (("VS", "v"), ("PS", "m")):
-            if layer in keep:  # a re-initialised pathway starts from the data's frame t_s, as at t = 0
-                m = torch.as_tensor(keep[layer], dtype=v_in.dtype, device=v_in.device).reshape(-1, 1, 1)
-                if name == "v":
-                    v_in = joined(v_in, vision[:, seam], m)
-                else:
-                    m_in = joined(m_in, motor[:, seam], m)
+        # a re-initialised pathway starts from the data's frame t_s, as a sequence does at t = 0
+        if "VS" in keep:
+            v_in = joined(v_in, vision[:, seam], keep["VS"].reshape(-1, 1, 1))
+        if "PS" in keep:
+            m_in = joined(m_in, motor[:, seam], keep["PS"].reshape(-1, 1, 1))
         return self._continue(first, State(u, v), v_in, m_in, steps, vision, motor, record, beta)
 
     def imagine(
