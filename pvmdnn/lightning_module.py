@@ -281,10 +281,7 @@ class PVMDNNModule(L.LightningModule):
         probabilities that one pathway / its fast and middle layers are reset mid-sequence, and
         ``pathway_swap`` that one pathway is swapped for another sequence's mid-sequence (see the class).
         """
-        self._check_batch(batch)
-        u0 = self.network.learned_initial_internal(batch["idxd"])
-        if intention_dropout > 0:
-            u0 = self.drop_intentions(u0, intention_dropout, pathways=self.aid_pathways)
+        u0 = self.initial_states(batch, intention_dropout)
         vision, motor = batch["vision"], batch["motor"]
         steps = vision.shape[1] - 1
         if (pathway_reset > 0 or fast_reset > 0) and steps >= 2:
@@ -300,12 +297,25 @@ class PVMDNNModule(L.LightningModule):
         if pathway_swap > 0 and steps >= 2 and batch_size >= 2:
             t_r = int(torch.randint(1, steps, ()))  # one swap step per batch
             keep = self.drop_intentions(u0, pathway_swap, return_masks=True, pathways=self.aid_pathways)
-            shift = int(torch.randint(1, batch_size, ()))  # partner b + shift (mod B): never the sequence itself
-            source = swap_partners(batch_size, shift, vision.device)
+            source = self.random_partners(batch_size, vision.device)
             return self.network.rollout_with_reset(
                 u0, steps, vision, motor, t_r, keep, record, teacher_forcing, source=source
             )
         return self.network.rollout(u0, steps, "closed", vision, motor, record, teacher_forcing=teacher_forcing)
+
+    def initial_states(self, batch: dict[str, Tensor], intention_dropout: float = 0.0) -> dict[str, Tensor]:
+        """The batch's learned u^0 (batch checked first), with ``intention_dropout`` applied if > 0."""
+        self._check_batch(batch)
+        u0 = self.network.learned_initial_internal(batch["idxd"])
+        if intention_dropout > 0:
+            u0 = self.drop_intentions(u0, intention_dropout, pathways=self.aid_pathways)
+        return u0
+
+    @staticmethod
+    def random_partners(batch_size: int, device: torch.device) -> Tensor:
+        """``source`` (B,) pairing sequence b with b + k mod B, k drawn in 1..B-1: never the sequence itself."""
+        shift = int(torch.randint(1, batch_size, ()))
+        return swap_partners(batch_size, shift, device)
 
     def chained_loop(
         self,
@@ -323,16 +333,12 @@ class PVMDNNModule(L.LightningModule):
         Returns:
             (rollout of 2L-2 steps, visual targets (B, 2L-2, H, W), proprioceptive targets (B, 2L-2, D, S)).
         """
-        self._check_batch(batch)
         vision, motor, index = batch["vision"], batch["motor"], batch["idxd"]
         batch_size, length = vision.shape[:2]
-        shift = int(torch.randint(1, batch_size, ()))
-        source = swap_partners(batch_size, shift, vision.device)
+        source = self.random_partners(batch_size, vision.device)
         joined_v = torch.cat([vision, vision[source, 1:]], 1)  # (B, 2L-1, H, W)
         joined_m = torch.cat([motor, motor[source, 1:]], 1)  # (B, 2L-1, D, S)
-        u0 = self.network.learned_initial_internal(index)
-        if intention_dropout > 0:
-            u0 = self.drop_intentions(u0, intention_dropout, pathways=self.aid_pathways)
+        u0 = self.initial_states(batch, intention_dropout)  # checks the batch
         keep = self.drop_intentions(u0, 1.0, return_masks=True, pathways=self.aid_pathways)
         following = self.network.learned_initial_internal(index[source])
         rollout = self.network.rollout_chained(
