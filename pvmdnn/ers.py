@@ -123,7 +123,9 @@ class ERSConfig:
             ``"neutral"`` restarts it from u = 0 at every window start s > 0, so the unobserved
             pathway is regenerated inside each window from what the optimised layers hold,
             through the lateral kernels (as a pathway started from neutral is in training with
-            ``intention_dropout``).
+            ``intention_dropout``, or reset mid-sequence with ``pathway_reset``). Either one value for
+            every condition or a mapping modality -> value (``{"vision": "carry", "motor": "neutral"}``;
+            a modality left out carries), as for ``layers``.
     """
 
     window: int = 30
@@ -137,7 +139,7 @@ class ERSConfig:
     window_start_activation: Literal["context", "tanh"] = "context"
     unobserved_first_input: Literal["prediction", "observation"] = "prediction"
     layers: tuple[str, ...] | dict[str, tuple[str, ...]] = LAYERS
-    unoptimised_start: Literal["carry", "neutral"] = "carry"
+    unoptimised_start: Literal["carry", "neutral"] | dict[str, Literal["carry", "neutral"]] = "carry"
 
     def __post_init__(self) -> None:
         self.window = _integer_at_least("ers.window (W)", self.window, 1)
@@ -164,8 +166,16 @@ class ERSConfig:
             self.layers = {m: self._layer_list(f"ers.layers.{m}", x) for m, x in self.layers.items()}
         else:
             self.layers = self._layer_list("ers.layers", self.layers)
-        if self.unoptimised_start not in ("carry", "neutral"):
-            raise ValueError(f"ers.unoptimised_start must be 'carry' or 'neutral', got {self.unoptimised_start!r}")
+        starts = self.unoptimised_start if isinstance(self.unoptimised_start, dict) else {"": self.unoptimised_start}
+        bad = [m for m in starts if m and m not in MODALITIES]
+        if bad:
+            raise ValueError(f"ers.unoptimised_start: unknown modalities {bad}; expected some of {MODALITIES}")
+        for m, value in starts.items():
+            if value not in ("carry", "neutral"):
+                key = f"ers.unoptimised_start.{m}" if m else "ers.unoptimised_start"
+                raise ValueError(f"{key} must be 'carry' or 'neutral', got {value!r}")
+        if isinstance(self.unoptimised_start, dict):
+            self.unoptimised_start = dict(self.unoptimised_start)
         if self.unobserved_first_input not in ("prediction", "observation"):
             raise ValueError(
                 f"ers.unobserved_first_input must be 'prediction' or 'observation', got {self.unobserved_first_input!r}"
@@ -185,6 +195,12 @@ class ERSConfig:
         if isinstance(self.layers, dict):
             return self.layers.get(modality, LAYERS)
         return self.layers
+
+    def start_for(self, modality: str) -> str:
+        """``"carry"`` or ``"neutral"``: where ``modality``'s condition starts the layers it does not optimise."""
+        if isinstance(self.unoptimised_start, dict):
+            return self.unoptimised_start.get(modality, "carry")
+        return self.unoptimised_start
 
     @property
     def optimised_layers(self) -> tuple[str, ...]:
@@ -347,13 +363,32 @@ class ErrorRegression:
         An element's condition follows from its (w_V, w_P): vision only, proprioception only, or both.
         """
         cfg = self.config
-        names = [
-            "both" if a > 0 and b > 0 else "motor" if b > 0 else "vision" if a > 0 else "both" for a, b in w.tolist()
-        ]
+        names = self.condition_names(w)
         return {
             k: w.new_tensor([float(k in cfg.layers_for(m)) for m in names]).view(-1, *([1] * (x.dim() - 1)))
             for k, x in params.items()
         }
+
+    @staticmethod
+    def condition_names(w: Tensor) -> list[str]:
+        """The condition of each element, from its (w_V, w_P): ``"vision"``, ``"motor"`` or ``"both"``."""
+        return [
+            "both" if a > 0 and b > 0 else "motor" if b > 0 else "vision" if a > 0 else "both" for a, b in w.tolist()
+        ]
+
+    def restart_masks(self, w: Tensor, params: dict[str, Tensor]) -> dict[str, Tensor]:
+        """layer -> (B, 1, ...) 0/1, 0 where element b's window restarts the layer from u = 0.
+
+        A layer restarts where the element's condition does not optimise it and its
+        ``ERSConfig.unoptimised_start`` is ``"neutral"``; only layers that some element restarts.
+        """
+        neutral = w.new_tensor([float(self.config.start_for(m) == "neutral") for m in self.condition_names(w)])
+        out = {}
+        for k, m in self.optimised_masks(w, params).items():
+            keep = 1.0 - (1.0 - m) * neutral.view_as(m)
+            if not bool(keep.all()):
+                out[k] = keep
+        return out
 
     def _window_state(self, u: dict[str, Tensor], start: int) -> State:
         """The window's initial State from U_s (see the module docstring for the activations)."""
@@ -492,11 +527,7 @@ class ErrorRegression:
         }
         grad_masks = self.layer_masks(w, params)
         # Layers restarted from neutral at every window start (ERSConfig.unoptimised_start): (B, 1, ...) 0/1 to keep.
-        restart = (
-            {k: m for k, m in self.optimised_masks(w, params).items() if not bool(m.all())}
-            if cfg.unoptimised_start == "neutral"
-            else {}
-        )
+        restart = self.restart_masks(w, params)
         observed = (w > 0).view(batch, 2, 1, 1)  # [:, 0] masks (B, H, W) frames, [:, 1] (B, D, S) codes
         feed_prediction = cfg.unobserved_first_input == "prediction"
         first_v, first_m = vision[:, 0], motor[:, 0]  # inputs of the window's first step

@@ -240,6 +240,8 @@ def test_entrainment_uses_only_the_named_modality(trained, modality, external, c
         ({"window_start_activation": "relu"}, "window_start_activation"),
         ({"unobserved_first_input": "zeros"}, "unobserved_first_input"),
         ({"unoptimised_start": "zeros"}, "unoptimised_start"),
+        ({"unoptimised_start": {"touch": "neutral"}}, "unoptimised_start"),
+        ({"unoptimised_start": {"motor": "zeros"}}, "unoptimised_start.motor"),
         ({"layers": ()}, "layers"),
         ({"layers": ("VS", "VX")}, "layers"),
         ({"layers": {"touch": ("VS",)}}, "layers"),
@@ -363,3 +365,24 @@ def test_unoptimised_layers_restart_from_neutral_at_every_window_start(trained):
         v[1:], m[1:], steps=steps, modality="motor"
     )
     torch.testing.assert_close(neutral.vision[1:], alone.vision, rtol=0, atol=1e-10)
+
+
+def test_unoptimised_start_per_modality(trained):
+    """{"vision": "carry", "motor": "neutral"}: each condition of one batch as if run with its own setting."""
+    net, vision, motor = trained
+    net = copy.deepcopy(net).double()
+    v, m = vision[:1].double().expand(2, -1, -1, -1), motor[:1].double().expand(2, -1, -1, -1)
+    layers = {"vision": ("VF", "VM", "VS"), "motor": ("PF", "PM", "PS")}
+    mixed = ErrorRegression(
+        net, small_config(layers=layers, unoptimised_start={"vision": "carry", "motor": "neutral"})
+    ).run(v, m, steps=8, modality=["vision", "motor"])
+    for i, (modality, start) in enumerate((("vision", "carry"), ("motor", "neutral"))):
+        alone = ErrorRegression(net, small_config(layers=layers[modality], unoptimised_start=start)).run(
+            v[i : i + 1], m[i : i + 1], steps=8, modality=modality
+        )
+        torch.testing.assert_close(mixed.vision[i : i + 1], alone.vision, rtol=0, atol=1e-10)
+        torch.testing.assert_close(mixed.motor[i : i + 1], alone.motor, rtol=0, atol=1e-10)
+    # The visual pathway of the motor condition restarts from neutral, the vision condition's P carries on.
+    assert torch.equal(mixed.final_window_initial["VS"][1], torch.zeros_like(mixed.final_window_initial["VS"][1]))
+    assert mixed.final_window_initial["PS"][0].abs().sum() > 0
+    assert ERSConfig(unoptimised_start={"motor": "neutral"}).start_for("vision") == "carry"
