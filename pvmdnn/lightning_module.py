@@ -36,6 +36,7 @@ from pvmdnn.network import (
 
 SIZE_KEYS = ("image_size", "num_joints", "softmax_units", "num_sequences", "visual", "proprio")
 AID_PATHWAYS = ("both", "visual", "proprioceptive")  # which pathway the training aids may drop, reset or swap
+AIDS = ("intention_dropout", "pathway_reset", "fast_reset", "pathway_swap", "sequence_chain")  # aid_pathways keys
 
 
 def _norm(value: Any) -> Any:
@@ -119,7 +120,8 @@ class PVMDNNModule(L.LightningModule):
             other sequence's trajectory at t_r, while the targets stay this sequence's. The pathway must then
             *switch* primitives, following the other pathway through the lateral kernels, which is what ERS on
             one modality asks of the unobserved pathway when the observed primitive changes. A training aid;
-            the paper: 0 (the default). Not combined with ``pathway_reset`` / ``fast_reset``.
+            the paper: 0 (the default). Not combined with ``fast_reset``, nor with ``pathway_reset`` unless
+            ``aid_pathways`` gives the two aids different single pathways.
         sequence_chain: Probability that a training batch is run as joined sequences: every sequence b is
             followed by another sequence of the batch (its frames 1..L-1 appended; all primitives start and end
             at the home posture, so the join is continuous, as in the ERS test sequences), and at the seam one
@@ -135,7 +137,11 @@ class PVMDNNModule(L.LightningModule):
             ``pathway_swap`` and ``sequence_chain`` act on: ``"both"`` (each with equal chance, the default),
             ``"visual"`` or ``"proprioceptive"`` (that one only, with the full probability). ``"visual"`` with
             ``pathway_swap`` asks only V to follow P_S back to the ongoing primitive, the direction ERS
-            on proprioception needs for recalling vision (docs/results.md reports what it gave).
+            on proprioception needs for recalling vision (docs/results.md reports what it gave). A mapping
+            aid -> pathway sets it per aid (aids left out: ``"both"``), e.g. ``{pathway_swap: proprioceptive,
+            pathway_reset: visual}``: then ``pathway_swap`` and ``pathway_reset`` may be combined, at one
+            step t_r per batch and on disjoint sets of sequences (one draw r per sequence: r < p_swap swaps,
+            p_swap <= r < p_swap + p_reset resets; so p_swap + p_reset <= 1).
         slow_state_penalty: λ of an activity penalty added to the training loss, λ Σ_t (mean_i (u_i^t)² of V_S +
             mean_i (u_i^t)² of P_S) per sequence: it keeps the slow layers' internal states out of the tanh's
             flat tails, where a layer no longer responds to its inputs (the lateral V_S → P_S drive was found to
@@ -177,7 +183,7 @@ class PVMDNNModule(L.LightningModule):
         fast_reset: float = 0.0,
         pathway_swap: float = 0.0,
         sequence_chain: float = 0.0,
-        aid_pathways: str = "both",
+        aid_pathways: str | dict[str, str] = "both",
         slow_state_penalty: float = 0.0,
         lr_scales: dict[str, float] | None = None,
     ) -> None:
@@ -223,13 +229,25 @@ class PVMDNNModule(L.LightningModule):
         ):
             if not 0.0 <= p <= 1.0:
                 raise ValueError(f"model.{key} must be in [0, 1], got {p}")
-        if pathway_swap > 0 and (pathway_reset > 0 or fast_reset > 0):
+        self.aid_pathways = self._check_aid_pathways(aid_pathways)
+        if pathway_swap > 0 and fast_reset > 0:
             raise ValueError(
-                f"model.pathway_swap ({pathway_swap}) cannot be combined with model.pathway_reset ({pathway_reset}) "
-                f"or model.fast_reset ({fast_reset}): set the others to 0"
+                f"model.pathway_swap ({pathway_swap}) cannot be combined with model.fast_reset ({fast_reset}): "
+                "set one of them to 0"
             )
-        if aid_pathways not in AID_PATHWAYS:
-            raise ValueError(f"model.aid_pathways must be one of {list(AID_PATHWAYS)}, got {aid_pathways!r}")
+        if pathway_swap > 0 and pathway_reset > 0:
+            swapped, reset = self.pathways_for("pathway_swap"), self.pathways_for("pathway_reset")
+            if "both" in (swapped, reset) or swapped == reset:
+                raise ValueError(
+                    f"model.pathway_swap ({pathway_swap}) and model.pathway_reset ({pathway_reset}) can only be "
+                    "combined on different pathways, e.g. model.aid_pathways {pathway_swap: proprioceptive, "
+                    f"pathway_reset: visual}}; got {swapped!r} and {reset!r}: set one of them to 0 or map them"
+                )
+            if pathway_swap + pathway_reset > 1:
+                raise ValueError(
+                    f"model.pathway_swap + model.pathway_reset must be <= 1 (they act on disjoint sequences), "
+                    f"got {pathway_swap} + {pathway_reset}"
+                )
         if teacher_forcing_epochs is not None and teacher_forcing_epochs < 1:
             raise ValueError(f"model.teacher_forcing_epochs must be >= 1 or null, got {teacher_forcing_epochs}")
         self.vision_weight, self.motor_weight = float(vision_weight), float(motor_weight)
@@ -242,7 +260,6 @@ class PVMDNNModule(L.LightningModule):
         )
         self.pathway_swap = float(pathway_swap)
         self.sequence_chain = float(sequence_chain)
-        self.aid_pathways = aid_pathways
         names = dict(self.named_parameters())
         for name, scale in (lr_scales or {}).items():
             if name not in names:
@@ -262,6 +279,26 @@ class PVMDNNModule(L.LightningModule):
         self._recognition: dict[str, RecognitionTarget] | None = None
 
     # ------------------------------------------------------------------ closed-loop pass
+    @staticmethod
+    def _check_aid_pathways(aid_pathways: str | dict[str, str]) -> str | dict[str, str]:
+        if isinstance(aid_pathways, dict):
+            unknown = [a for a in aid_pathways if a not in AIDS]
+            if unknown:
+                raise ValueError(f"model.aid_pathways: unknown aids {unknown}; expected some of {list(AIDS)}")
+            for aid, pathways in aid_pathways.items():
+                if pathways not in AID_PATHWAYS:
+                    raise ValueError(f"model.aid_pathways.{aid} must be one of {list(AID_PATHWAYS)}, got {pathways!r}")
+            return dict(aid_pathways)
+        if aid_pathways not in AID_PATHWAYS:
+            raise ValueError(f"model.aid_pathways must be one of {list(AID_PATHWAYS)}, got {aid_pathways!r}")
+        return aid_pathways
+
+    def pathways_for(self, aid: str) -> str:
+        """``"both"``, ``"visual"`` or ``"proprioceptive"``: the pathway(s) that ``aid`` acts on (``aid_pathways``)."""
+        if isinstance(self.aid_pathways, dict):
+            return self.aid_pathways.get(aid, "both")
+        return self.aid_pathways
+
     def closed_loop(
         self,
         batch: dict[str, Tensor],
@@ -283,20 +320,34 @@ class PVMDNNModule(L.LightningModule):
         """
         u0 = self.initial_states(batch, intention_dropout)
         vision, motor = batch["vision"], batch["motor"]
-        steps = vision.shape[1] - 1
+        steps, batch_size = vision.shape[1] - 1, vision.shape[0]
         if (pathway_reset > 0 or fast_reset > 0) and steps >= 2:
             t_r = int(torch.randint(1, steps, ()))  # one reset step per batch
-            keep = self.drop_intentions(u0, pathway_reset, return_masks=True, pathways=self.aid_pathways)
+            if pathway_swap > 0 and batch_size >= 2:  # on disjoint sequences, different pathways (checked in __init__)
+                draw = torch.rand(batch_size, device=vision.device)
+                swap = self.drop_intentions(
+                    u0, pathway_swap, return_masks=True, pathways=self.pathways_for("pathway_swap"), draw=draw
+                )
+                rest = torch.where(draw < pathway_swap, 2.0, draw - pathway_swap)  # 2: never reset where swapped
+                reset = self.drop_intentions(
+                    u0, pathway_reset, return_masks=True, pathways=self.pathways_for("pathway_reset"), draw=rest
+                )
+                source = self.random_partners(batch_size, vision.device)
+                return self.network.rollout_with_reset(
+                    u0, steps, vision, motor, t_r, swap, record, teacher_forcing, source=source, reset=reset
+                )
+            keep = self.drop_intentions(
+                u0, pathway_reset, return_masks=True, pathways=self.pathways_for("pathway_reset")
+            )
             if fast_reset > 0:
                 fast = self.drop_intentions(
-                    u0, fast_reset, return_masks=True, layers=FAST_LAYERS, pathways=self.aid_pathways
+                    u0, fast_reset, return_masks=True, layers=FAST_LAYERS, pathways=self.pathways_for("fast_reset")
                 )
                 keep = {k: m * fast[k] for k, m in keep.items()}
             return self.network.rollout_with_reset(u0, steps, vision, motor, t_r, keep, record, teacher_forcing)
-        batch_size = vision.shape[0]
         if pathway_swap > 0 and steps >= 2 and batch_size >= 2:
             t_r = int(torch.randint(1, steps, ()))  # one swap step per batch
-            keep = self.drop_intentions(u0, pathway_swap, return_masks=True, pathways=self.aid_pathways)
+            keep = self.drop_intentions(u0, pathway_swap, return_masks=True, pathways=self.pathways_for("pathway_swap"))
             source = self.random_partners(batch_size, vision.device)
             return self.network.rollout_with_reset(
                 u0, steps, vision, motor, t_r, keep, record, teacher_forcing, source=source
@@ -308,7 +359,7 @@ class PVMDNNModule(L.LightningModule):
         self._check_batch(batch)
         u0 = self.network.learned_initial_internal(batch["idxd"])
         if intention_dropout > 0:
-            u0 = self.drop_intentions(u0, intention_dropout, pathways=self.aid_pathways)
+            u0 = self.drop_intentions(u0, intention_dropout, pathways=self.pathways_for("intention_dropout"))
         return u0
 
     @staticmethod
@@ -339,7 +390,7 @@ class PVMDNNModule(L.LightningModule):
         joined_v = torch.cat([vision, vision[source, 1:]], 1)  # (B, 2L-1, H, W)
         joined_m = torch.cat([motor, motor[source, 1:]], 1)  # (B, 2L-1, D, S)
         u0 = self.initial_states(batch, intention_dropout)  # checks the batch
-        keep = self.drop_intentions(u0, 1.0, return_masks=True, pathways=self.aid_pathways)
+        keep = self.drop_intentions(u0, 1.0, return_masks=True, pathways=self.pathways_for("sequence_chain"))
         following = self.network.learned_initial_internal(index[source])
         rollout = self.network.rollout_chained(
             u0, following, joined_v, joined_m, length - 1, keep, record, teacher_forcing
@@ -353,6 +404,7 @@ class PVMDNNModule(L.LightningModule):
         return_masks: bool = False,
         layers: tuple[str, ...] = LAYERS,
         pathways: str = "both",
+        draw: Tensor | None = None,
     ) -> dict[str, Tensor]:
         """u^0 with, per sequence and with probability p, one pathway's layers set to the neutral 0.
 
@@ -360,10 +412,10 @@ class PVMDNNModule(L.LightningModule):
         ``pathways="both"``, r < p/2 neutralises the proprioceptive layers and p/2 <= r < p the visual ones;
         with ``"visual"`` / ``"proprioceptive"``, r < p neutralises that pathway and the other is never
         touched. Only layers in ``layers`` are touched. With ``return_masks`` the per-layer 0/1 multipliers
-        (B, 1, ...) are returned instead.
+        (B, 1, ...) are returned instead. ``draw`` (B,) replaces the random r (to share one draw between aids).
         """
         ref = u0["PS"]
-        r = torch.rand(ref.shape[0], device=ref.device)
+        r = torch.rand(ref.shape[0], device=ref.device) if draw is None else draw
         never = torch.ones_like(r, dtype=torch.bool)
         if pathways == "both":
             keep = {"P": r >= p / 2, "V": (r < p / 2) | (r >= p)}  # (B,) bool

@@ -449,6 +449,7 @@ class PVMDNN(nn.Module):
         record: tuple[str, ...] | str = (),
         teacher_forcing: float = 0.0,
         source: Tensor | None = None,
+        reset: dict[str, Tensor] | None = None,
     ) -> Rollout:
         """A closed-loop rollout in which some layers are reset (or swapped) at ``reset_step``.
 
@@ -462,7 +463,9 @@ class PVMDNN(nn.Module):
         ``source[b]`` at t_r instead of the neutral one, u_b := u_source[b], v_b := v_source[b]; the
         modality that pathway predicts (vision for V_S, motor for P_S kept 0) also takes that sequence's
         fed-back input at t_r, so the swapped pathway carries on another sequence's trajectory and must
-        switch to its own sequence's primitive through the lateral kernels.
+        switch to its own sequence's primitive through the lateral kernels. ``reset`` (layer -> 0/1 like
+        ``keep``) then resets further layers to u = v = 0 at the same step, after the swap (a reset pathway
+        keeps its own fed-back input), so that one batch can swap one pathway and reset the other.
 
         Args:
             initial: As in :meth:`rollout`.
@@ -473,6 +476,9 @@ class PVMDNN(nn.Module):
             keep: layer -> 0/1 multiplier broadcastable to (B, *layer_shape); missing layers are kept.
             record: As in :meth:`rollout`.
             teacher_forcing: β, as in :meth:`rollout`.
+            source: (B,) sequence indices: swap the ``keep`` 0 layers for that sequence's instead of resetting.
+            reset: layer -> 0/1 multiplier, applied after the swap (only with ``source``; without it ``keep``
+                already resets).
         """
         if not 1 <= reset_step < steps:
             raise ValueError(f"reset_step must be in [1, {steps - 1}] for {steps} steps, got {reset_step}")
@@ -487,6 +493,8 @@ class PVMDNN(nn.Module):
 
         u = {k: replaced(x, keep[k]) if k in keep else x for k, x in first.final.u.items()}
         v = {k: replaced(x, keep[k]) if k in keep else x for k, x in first.final.v.items()}
+        for k, m in (reset or {}).items():
+            u[k], v[k] = u[k] * m, v[k] * m
         v_in, m_in = first.vision[:, -1], first.motor[:, -1]  # predictions of frame t_r: (B, H, W), (B, D, S)
         if beta > 0:
             v_in = (1.0 - beta) * v_in + beta * vision[:, reset_step]

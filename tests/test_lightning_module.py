@@ -253,11 +253,6 @@ def test_sequence_chain_trains_on_joined_pairs_of_the_batch():
     assert make_module().sequence_chain == 0.0
 
 
-def test_pathway_swap_is_not_combined_with_resets():
-    with pytest.raises(ValueError, match="model.pathway_swap .* cannot be combined"):
-        make_module(pathway_swap=0.2, pathway_reset=0.2)
-
-
 def test_rollout_with_reset_checks_the_reset_step():
     module, batch = make_module(), tiny_batch()
     u0 = module.network.learned_initial_internal(batch["idxd"])
@@ -373,3 +368,63 @@ def test_ers_settings_can_be_given_as_a_mapping_and_are_checked():
         make_module(ers={"window": 0})
     with pytest.raises(TypeError, match="model.ers"):
         make_module(ers=[10, 10])
+
+
+def test_a_swap_and_a_reset_combine_on_disjoint_sequences_and_pathways():
+    """aid_pathways {pathway_swap: proprioceptive, pathway_reset: visual}: P swapped or V reset, never both."""
+    aids = {"pathway_swap": "proprioceptive", "pathway_reset": "visual"}
+    module, batch = make_module(pathway_swap=0.5, pathway_reset=0.5, aid_pathways=aids), tiny_batch(n=40)
+    net, (vision, motor), n = module.network, (batch["vision"], batch["motor"]), 40
+    steps = vision.shape[1] - 1
+    torch.manual_seed(5)
+    out = module.closed_loop(batch, pathway_swap=0.5, pathway_reset=0.5)
+    torch.manual_seed(5)  # the same draws, in the same order
+    t_r = int(torch.randint(1, steps, ()))
+    swapped = torch.rand(n) < 0.5  # p_swap + p_reset = 1: every other sequence has V reset
+    source = module.random_partners(n, vision.device)
+    assert 5 < int(swapped.sum()) < 35
+    plain = net.rollout(net.learned_initial_internal(batch["idxd"]), t_r, "closed", vision, motor, "all")
+    m = swapped.float()
+    u, v = {}, {}
+    for k in LAYERS:
+        for name, x in (("u", plain.internal[k][:, -1]), ("v", plain.activations[k][:, -1])):
+            mk = m.view(-1, *([1] * (x.dim() - 1)))
+            (u if name == "u" else v)[k] = x * (1 - mk) + x[source] * mk if k in PROPRIO_LAYERS else x * mk
+    m_in = torch.where(swapped.view(-1, 1, 1), plain.motor[:, -1][source], plain.motor[:, -1])
+    rest = net.rollout(State(u, v), steps - t_r, "closed", plain.vision[:, -1:], m_in.unsqueeze(1))
+    torch.testing.assert_close(out.vision[:, :t_r], plain.vision)
+    torch.testing.assert_close(out.vision[:, t_r:], rest.vision)
+    torch.testing.assert_close(out.motor_log[:, t_r:], rest.motor_log)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"pathway_swap": 0.5, "pathway_reset": 0.5}, "only be combined on different pathways"),
+        (
+            {"pathway_swap": 0.5, "pathway_reset": 0.5, "aid_pathways": {"pathway_swap": "visual"}},
+            "only be combined on different pathways",
+        ),
+        (
+            {
+                "pathway_swap": 0.6,
+                "pathway_reset": 0.5,
+                "aid_pathways": {"pathway_swap": "visual", "pathway_reset": "proprioceptive"},
+            },
+            r"pathway_swap \+ model.pathway_reset must be <= 1",
+        ),
+        ({"pathway_swap": 0.5, "fast_reset": 0.5}, "cannot be combined with model.fast_reset"),
+        ({"aid_pathways": {"swap": "visual"}}, "unknown aids"),
+        ({"aid_pathways": {"pathway_swap": "vision"}}, "model.aid_pathways.pathway_swap must be one of"),
+    ],
+)
+def test_aid_combinations_are_checked(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        make_module(**kwargs)
+
+
+def test_aid_pathways_per_aid():
+    module = make_module(aid_pathways={"pathway_swap": "proprioceptive"})
+    assert module.pathways_for("pathway_swap") == "proprioceptive"
+    assert module.pathways_for("intention_dropout") == "both"
+    assert make_module(aid_pathways="visual").pathways_for("sequence_chain") == "visual"
