@@ -17,8 +17,8 @@ model:
     pathway_swap: 0.5            # half the sequences have their proprioceptive pathway swapped mid-sequence...
     aid_pathways: proprioceptive # ...(only that one), so it must learn to follow V_S to the sequence's primitive
     slow_state_penalty: 0.01     # keeps P_S out of the tanh's flat tails (it saturates without it)
-    ers:                         # make fit's cheap settings; each modality's ERS updates its own pathway only
-      window: 10
-      iterations: 10
+    ers:                         # W = 20, 10 iterations (the paper: 30, 50): at make fit's W = 10 recall from
+      window: 20                 # vision held on one of two seeds, at 20 on both; each modality's ERS updates
+      iterations: 10             # its own pathway only
       lr: 0.1
       layers: {vision: [VF, VM, VS], motor: [PF, PM, PS]}

@@ -74,6 +74,7 @@ def test_the_recall_from_vision_overlay_changes_only_its_recipe():
         "vision": ["VF", "VM", "VS"],
         "motor": ["PF", "PM", "PS"],
     }
+    assert (model.ers.window, model.ers.iterations) == (20, 10)
     changed = {"proprio", "pathway_swap", "aid_pathways", "slow_state_penalty", "ers"}
     for key in set(vars(base)) - changed:
         assert model[key] == base[key], key
