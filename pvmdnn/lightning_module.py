@@ -321,36 +321,29 @@ class PVMDNNModule(L.LightningModule):
         u0 = self.initial_states(batch, intention_dropout)
         vision, motor = batch["vision"], batch["motor"]
         steps, batch_size = vision.shape[1] - 1, vision.shape[0]
-        if (pathway_reset > 0 or fast_reset > 0) and steps >= 2:
-            t_r = int(torch.randint(1, steps, ()))  # one reset step per batch
-            if pathway_swap > 0 and batch_size >= 2:  # on disjoint sequences, different pathways (checked in __init__)
-                draw = torch.rand(batch_size, device=vision.device)
+        swapping = pathway_swap > 0 and batch_size >= 2
+        if steps >= 2 and (swapping or pathway_reset > 0 or fast_reset > 0):
+            t_r = int(torch.randint(1, steps, ()))  # one reset / swap step per batch
+            draw = torch.rand(batch_size, device=vision.device)  # one draw r per sequence, shared by the aids
+            swap, source, reset = {}, None, {}
+            if swapping:
                 swap = self.drop_intentions(
                     u0, pathway_swap, return_masks=True, pathways=self.pathways_for("pathway_swap"), draw=draw
                 )
-                rest = torch.where(draw < pathway_swap, 2.0, draw - pathway_swap)  # 2: never reset where swapped
-                reset = self.drop_intentions(
-                    u0, pathway_reset, return_masks=True, pathways=self.pathways_for("pathway_reset"), draw=rest
-                )
+                # A reset acts on the other sequences only (__init__ checks: another pathway, p_swap + p_reset <= 1).
+                draw = torch.where(draw < pathway_swap, 2.0, draw - pathway_swap)
                 source = self.random_partners(batch_size, vision.device)
-                return self.network.rollout_with_reset(
-                    u0, steps, vision, motor, t_r, swap, record, teacher_forcing, source=source, reset=reset
+            if pathway_reset > 0 or fast_reset > 0:
+                reset = self.drop_intentions(
+                    u0, pathway_reset, return_masks=True, pathways=self.pathways_for("pathway_reset"), draw=draw
                 )
-            keep = self.drop_intentions(
-                u0, pathway_reset, return_masks=True, pathways=self.pathways_for("pathway_reset")
-            )
-            if fast_reset > 0:
-                fast = self.drop_intentions(
-                    u0, fast_reset, return_masks=True, layers=FAST_LAYERS, pathways=self.pathways_for("fast_reset")
-                )
-                keep = {k: m * fast[k] for k, m in keep.items()}
-            return self.network.rollout_with_reset(u0, steps, vision, motor, t_r, keep, record, teacher_forcing)
-        if pathway_swap > 0 and steps >= 2 and batch_size >= 2:
-            t_r = int(torch.randint(1, steps, ()))  # one swap step per batch
-            keep = self.drop_intentions(u0, pathway_swap, return_masks=True, pathways=self.pathways_for("pathway_swap"))
-            source = self.random_partners(batch_size, vision.device)
+                if fast_reset > 0:
+                    fast = self.drop_intentions(
+                        u0, fast_reset, return_masks=True, layers=FAST_LAYERS, pathways=self.pathways_for("fast_reset")
+                    )
+                    reset = {k: m * fast[k] for k, m in reset.items()}
             return self.network.rollout_with_reset(
-                u0, steps, vision, motor, t_r, keep, record, teacher_forcing, source=source
+                u0, steps, vision, motor, t_r, swap, record, teacher_forcing, source=source, reset=reset
             )
         return self.network.rollout(u0, steps, "closed", vision, motor, record, teacher_forcing=teacher_forcing)
 

@@ -464,8 +464,8 @@ class PVMDNN(nn.Module):
         modality that pathway predicts (vision for V_S, motor for P_S kept 0) also takes that sequence's
         fed-back input at t_r, so the swapped pathway carries on another sequence's trajectory and must
         switch to its own sequence's primitive through the lateral kernels. ``reset`` (layer -> 0/1 like
-        ``keep``) then resets further layers to u = v = 0 at the same step, after the swap (a reset pathway
-        keeps its own fed-back input), so that one batch can swap one pathway and reset the other.
+        ``keep``) resets layers to u = v = 0 at the same step, after ``keep`` (a reset pathway keeps its own
+        fed-back input), so that one batch can swap one pathway and reset the other.
 
         Args:
             initial: As in :meth:`rollout`.
@@ -477,8 +477,7 @@ class PVMDNN(nn.Module):
             record: As in :meth:`rollout`.
             teacher_forcing: β, as in :meth:`rollout`.
             source: (B,) sequence indices: swap the ``keep`` 0 layers for that sequence's instead of resetting.
-            reset: layer -> 0/1 multiplier, applied after the swap (only with ``source``; without it ``keep``
-                already resets).
+            reset: layer -> 0/1 multiplier (0: u = v = 0), applied after ``keep`` (and the swap).
         """
         if not 1 <= reset_step < steps:
             raise ValueError(f"reset_step must be in [1, {steps - 1}] for {steps} steps, got {reset_step}")
