@@ -159,27 +159,28 @@ class ERSConfig:
             raise ValueError(
                 f"ers.window_start_activation must be 'context' or 'tanh', got {self.window_start_activation!r}"
             )
-        if isinstance(self.layers, dict):
-            bad = [m for m in self.layers if m not in MODALITIES]
-            if bad:
-                raise ValueError(f"ers.layers: unknown modalities {bad}; expected some of {MODALITIES}")
-            self.layers = {m: self._layer_list(f"ers.layers.{m}", x) for m, x in self.layers.items()}
-        else:
-            self.layers = self._layer_list("ers.layers", self.layers)
-        starts = self.unoptimised_start if isinstance(self.unoptimised_start, dict) else {"": self.unoptimised_start}
-        bad = [m for m in starts if m and m not in MODALITIES]
-        if bad:
-            raise ValueError(f"ers.unoptimised_start: unknown modalities {bad}; expected some of {MODALITIES}")
-        for m, value in starts.items():
-            if value not in ("carry", "neutral"):
-                key = f"ers.unoptimised_start.{m}" if m else "ers.unoptimised_start"
-                raise ValueError(f"{key} must be 'carry' or 'neutral', got {value!r}")
-        if isinstance(self.unoptimised_start, dict):
-            self.unoptimised_start = dict(self.unoptimised_start)
+        self.layers = self._per_modality("ers.layers", self.layers, self._layer_list)
+        self.unoptimised_start = self._per_modality("ers.unoptimised_start", self.unoptimised_start, self._start)
         if self.unobserved_first_input not in ("prediction", "observation"):
             raise ValueError(
                 f"ers.unobserved_first_input must be 'prediction' or 'observation', got {self.unobserved_first_input!r}"
             )
+
+    @staticmethod
+    def _per_modality(key: str, value: object, check: Callable[[str, object], object]) -> object:
+        """``check(key, value)``, or for a mapping modality -> value each entry's, with the modalities checked."""
+        if not isinstance(value, dict):
+            return check(key, value)
+        bad = [m for m in value if m not in MODALITIES]
+        if bad:
+            raise ValueError(f"{key}: unknown modalities {bad}; expected some of {MODALITIES}")
+        return {m: check(f"{key}.{m}", x) for m, x in value.items()}
+
+    @staticmethod
+    def _start(key: str, value: object) -> str:
+        if value not in ("carry", "neutral"):
+            raise ValueError(f"{key} must be 'carry' or 'neutral', got {value!r}")
+        return value
 
     @staticmethod
     def _layer_list(key: str, layers: Sequence[str]) -> tuple[str, ...]:
