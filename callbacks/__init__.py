@@ -1,7 +1,8 @@
-"""Evaluation callbacks, each validation epoch (configurable period): one concern each."""
+"""Callbacks, one concern each: evaluation every validation epoch (configurable period), and the best checkpoint."""
 
+from callbacks.closed_loop_checkpoint import ClosedLoopCheckpoint
 from callbacks.ers_evaluation import ERSEvaluation
 from callbacks.generation_check import GenerationCheck
 from callbacks.initial_state_pca import InitialStatePCA
 
-__all__ = ["ERSEvaluation", "GenerationCheck", "InitialStatePCA"]
+__all__ = ["ClosedLoopCheckpoint", "ERSEvaluation", "GenerationCheck", "InitialStatePCA"]

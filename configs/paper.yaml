@@ -16,7 +16,7 @@ trainer:
   plugins:
     - class_path: pvmdnn.checkpointing.AtomicCheckpointIO   # a kill while saving never breaks last.ckpt
   callbacks:
-    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+    - class_path: callbacks.ClosedLoopCheckpoint   # a ModelCheckpoint ranking only epochs with teacher forcing off
       init_args:                 # the best epoch: best-<epoch>.ckpt (trainer.test after fit scores it)
         monitor: train/loss      # the paper validates on its training primitives: train/loss is that loss
         mode: min

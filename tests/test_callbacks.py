@@ -1,14 +1,18 @@
-"""Callback pieces: the PCA of initial states and when callbacks run."""
+"""Callback pieces: the PCA of initial states, when callbacks run, the closed-loop best checkpoint."""
 
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from types import SimpleNamespace
 
+import lightning as L
 import numpy as np
 import pytest
+import torch
+from lightning.pytorch.callbacks import ModelCheckpoint
 
-from callbacks import ERSEvaluation, GenerationCheck, InitialStatePCA
+from callbacks import ClosedLoopCheckpoint, ERSEvaluation, GenerationCheck, InitialStatePCA
 from callbacks._common import due
 from callbacks.initial_state_pca import initial_state_pca, pca_figure
 
@@ -100,3 +104,55 @@ def test_callbacks_score_every_sequence_whatever_the_batch_size(tmp_path):
     assert batch["idxd"].tolist() == [0, 1, 2, 3, 4]
     torch.testing.assert_close(batch["joints"], torch.from_numpy(joints))
     assert not batch["vision"].is_inference()
+
+
+class _ForcedThenClosed(L.LightningModule):
+    """A minimal module whose logged loss is lowest in the teacher-forced epochs (β > 0 before ``closed_from``)."""
+
+    def __init__(self, closed_from: int | None) -> None:
+        super().__init__()
+        self.w = torch.nn.Parameter(torch.zeros(1))
+        self.closed_from = closed_from
+
+    def current_teacher_forcing(self) -> float:
+        return 0.5 if self.closed_from is None or self.current_epoch < self.closed_from else 0.0
+
+    def training_step(self, batch, batch_idx):
+        loss = (self.w - 1.0) ** 2 + batch.sum() * 0
+        # forced epochs look easier: their logged loss is lower than any closed-loop epoch's
+        shown = 1.0 if self.current_teacher_forcing() > 0 else 10.0 + self.current_epoch % 3
+        self.log("train/loss", torch.tensor(shown))
+        return loss
+
+    def train_dataloader(self):
+        return torch.utils.data.DataLoader(torch.zeros(2, 1), batch_size=2)
+
+    def configure_optimizers(self):
+        return torch.optim.SGD(self.parameters(), lr=0.1)
+
+
+def _fit(tmp_path, module, callback) -> None:
+    trainer = L.Trainer(
+        default_root_dir=tmp_path, max_epochs=6, logger=False, callbacks=[callback],
+        enable_progress_bar=False, enable_model_summary=False, accelerator="cpu",
+    )  # fmt: skip
+    trainer.fit(module)
+
+
+def test_closed_loop_checkpoint_ranks_only_epochs_without_teacher_forcing(tmp_path):
+    kw = dict(monitor="train/loss", mode="min", save_top_k=1, save_on_train_epoch_end=True, filename="best-{epoch}")
+    plain = ModelCheckpoint(dirpath=tmp_path / "plain", **kw)
+    _fit(tmp_path, _ForcedThenClosed(closed_from=2), plain)
+    assert Path(plain.best_model_path).name == "best-epoch=0.ckpt"  # what a plain ModelCheckpoint keeps
+    closed = ClosedLoopCheckpoint(dirpath=tmp_path / "closed", **kw)
+    _fit(tmp_path, _ForcedThenClosed(closed_from=2), closed)
+    # closed-loop epochs 2..5 log 12, 10, 11, 12: the best is epoch 3, and nothing from epochs 0-1 was saved
+    assert Path(closed.best_model_path).name == "best-epoch=3.ckpt"
+    assert sorted(p.name for p in (tmp_path / "closed").iterdir()) == ["best-epoch=3.ckpt"]
+
+
+def test_closed_loop_checkpoint_warns_when_teacher_forcing_never_ends(tmp_path):
+    cb = ClosedLoopCheckpoint(dirpath=tmp_path / "ck", monitor="train/loss", save_on_train_epoch_end=True)
+    with pytest.warns(UserWarning, match="teacher_forcing_epochs"):
+        _fit(tmp_path, _ForcedThenClosed(closed_from=None), cb)
+    assert cb.best_model_path == "" and not (tmp_path / "ck").exists()

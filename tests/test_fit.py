@@ -66,7 +66,7 @@ def test_checkpoints_reload_to_identical_outputs(tiny_run):
     assert torch.equal(a.vision, b.vision) and torch.equal(a.motor, b.motor)
 
 
-def test_last_checkpoint_is_the_final_epoch_and_best_the_lowest_loss(tiny_run):
+def test_last_checkpoint_is_the_final_epoch_and_best_the_lowest_closed_loop_loss(tiny_run):
     cli, _ = tiny_run
     ckpt_dir = Path(cli.trainer.logger.log_dir) / "checkpoints"
     assert sorted(p.name for p in ckpt_dir.iterdir() if not p.name.startswith("best-")) == ["last.ckpt"]
@@ -78,7 +78,11 @@ def test_last_checkpoint_is_the_final_epoch_and_best_the_lowest_loss(tiny_run):
     loss = [e.value for e in events(Path(cli.trainer.logger.log_dir)).Scalars("train/loss")]
     per_epoch = len(loss) // 40
     epoch_end_loss = [loss[(i + 1) * per_epoch - 1] for i in range(40)]
-    assert best_epoch == min(range(40), key=epoch_end_loss.__getitem__), (best_epoch, epoch_end_loss)
+    # only the closed-loop epochs are ranked (ClosedLoopCheckpoint): β > 0 before epoch 20 in tiny.yaml
+    first_closed = cli.model.teacher_forcing_epochs
+    assert first_closed == 20
+    closed = range(first_closed, 40)
+    assert best_epoch == min(closed, key=epoch_end_loss.__getitem__), (best_epoch, epoch_end_loss)
 
 
 def test_saved_config_is_reusable(tiny_run):

@@ -1,0 +1,49 @@
+"""The best checkpoint among the epochs trained in pure closed loop."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import lightning as L
+from lightning.pytorch.callbacks import ModelCheckpoint
+from lightning.pytorch.utilities import rank_zero_warn
+
+
+def _teacher_forced(module: L.LightningModule) -> bool:
+    """Whether this epoch's training inputs were part target (β > 0, ``current_teacher_forcing``)."""
+    beta = getattr(module, "current_teacher_forcing", None)
+    return beta is not None and beta() > 0
+
+
+class ClosedLoopCheckpoint(ModelCheckpoint):
+    """A :class:`ModelCheckpoint` that ranks only the epochs trained with β = 0.
+
+    While teacher forcing is on, the fed-back inputs are ``β · target + (1 - β) · prediction``, so the
+    training loss of those epochs is measured on easier inputs than the paper's closed loop and can be
+    lower than that of any closed-loop epoch: a plain ``ModelCheckpoint(monitor="train/loss")`` may then
+    keep a half-trained, teacher-forced network as "best" (it happened with ``teacher_forcing_epochs``
+    at half of 3600 epochs, docs/results.md). This callback does nothing while β > 0 and behaves as
+    ``ModelCheckpoint`` (same arguments) from the first closed-loop epoch on. If training ends with
+    β still above 0 it has saved nothing and says so.
+    """
+
+    def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, *args: Any, **kwargs: Any) -> None:
+        if not _teacher_forced(pl_module):
+            super().on_train_batch_end(trainer, pl_module, *args, **kwargs)
+
+    def on_train_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if not _teacher_forced(pl_module):
+            super().on_train_epoch_end(trainer, pl_module)
+
+    def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if not _teacher_forced(pl_module):
+            super().on_validation_end(trainer, pl_module)
+
+    def on_train_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if not self.best_model_path and _teacher_forced(pl_module):
+            rank_zero_warn(
+                "ClosedLoopCheckpoint saved no checkpoint: training ended while teacher forcing was still on "
+                f"(β = {pl_module.current_teacher_forcing():.3g} at epoch {trainer.current_epoch}); "
+                "set model.teacher_forcing_epochs below trainer.max_epochs, or use last.ckpt"
+            )
+        super().on_train_end(trainer, pl_module)
