@@ -23,8 +23,8 @@ class ClosedLoopCheckpoint(ModelCheckpoint):
     lower than that of any closed-loop epoch: a plain ``ModelCheckpoint(monitor="train/loss")`` may then
     keep a half-trained, teacher-forced network as "best" (it happened with ``teacher_forcing_epochs``
     at half of 3600 epochs, docs/results.md). This callback does nothing while β > 0 and behaves as
-    ``ModelCheckpoint`` (same arguments) from the first closed-loop epoch on. If training ends with
-    β still above 0 it has saved nothing and says so.
+    ``ModelCheckpoint`` (same arguments) from the first closed-loop epoch on. If every epoch of a
+    fit was teacher-forced it has saved nothing and says so.
     """
 
     def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, *args: Any, **kwargs: Any) -> None:
@@ -40,10 +40,10 @@ class ClosedLoopCheckpoint(ModelCheckpoint):
             super().on_validation_end(trainer, pl_module)
 
     def on_train_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-        if not self.best_model_path and _teacher_forced(pl_module):
+        if not self.best_model_path and hasattr(pl_module, "current_teacher_forcing"):
             rank_zero_warn(
-                "ClosedLoopCheckpoint saved no checkpoint: training ended while teacher forcing was still on "
-                f"(β = {pl_module.current_teacher_forcing():.3g} at epoch {trainer.current_epoch}); "
-                "set model.teacher_forcing_epochs below trainer.max_epochs, or use last.ckpt"
+                f"ClosedLoopCheckpoint saved no checkpoint: all {trainer.current_epoch} epochs trained with "
+                "teacher forcing on (β > 0); set model.teacher_forcing_epochs below trainer.max_epochs, "
+                "or use last.ckpt"
             )
         super().on_train_end(trainer, pl_module)

@@ -151,8 +151,9 @@ def test_closed_loop_checkpoint_ranks_only_epochs_without_teacher_forcing(tmp_pa
     assert sorted(p.name for p in (tmp_path / "closed").iterdir()) == ["best-epoch=3.ckpt"]
 
 
-def test_closed_loop_checkpoint_warns_when_teacher_forcing_never_ends(tmp_path):
+@pytest.mark.parametrize("closed_from", [None, 6])  # never, or only after the last of the 6 epochs
+def test_closed_loop_checkpoint_warns_when_every_epoch_was_teacher_forced(tmp_path, closed_from):
     cb = ClosedLoopCheckpoint(dirpath=tmp_path / "ck", monitor="train/loss", save_on_train_epoch_end=True)
-    with pytest.warns(UserWarning, match="teacher_forcing_epochs"):
-        _fit(tmp_path, _ForcedThenClosed(closed_from=None), cb)
+    with pytest.warns(UserWarning, match="all 6 epochs trained with teacher forcing"):
+        _fit(tmp_path, _ForcedThenClosed(closed_from=closed_from), cb)
     assert cb.best_model_path == "" and not (tmp_path / "ck").exists()
