@@ -31,8 +31,13 @@ class ClosedLoopCheckpoint(ModelCheckpoint):
         if not _teacher_forced(pl_module):
             super().on_train_batch_end(trainer, pl_module, *args, **kwargs)
 
+    def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        self._closed_loop_epochs = 0  # of this fit, counted for the warning in on_train_end
+        super().on_train_start(trainer, pl_module)
+
     def on_train_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         if not _teacher_forced(pl_module):
+            self._closed_loop_epochs += 1
             super().on_train_epoch_end(trainer, pl_module)
 
     def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
@@ -40,7 +45,7 @@ class ClosedLoopCheckpoint(ModelCheckpoint):
             super().on_validation_end(trainer, pl_module)
 
     def on_train_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-        if not self.best_model_path and hasattr(pl_module, "current_teacher_forcing"):
+        if self._closed_loop_epochs == 0 and self.save_top_k != 0 and not self.best_model_path:
             rank_zero_warn(
                 f"ClosedLoopCheckpoint saved no checkpoint: all {trainer.current_epoch} epochs trained with "
                 "teacher forcing on (β > 0); set model.teacher_forcing_epochs below trainer.max_epochs, "

@@ -157,3 +157,9 @@ def test_closed_loop_checkpoint_warns_when_every_epoch_was_teacher_forced(tmp_pa
     with pytest.warns(UserWarning, match="all 6 epochs trained with teacher forcing"):
         _fit(tmp_path, _ForcedThenClosed(closed_from=closed_from), cb)
     assert cb.best_model_path == "" and not (tmp_path / "ck").exists()
+
+
+def test_closed_loop_checkpoint_does_not_warn_after_closed_loop_epochs(tmp_path, recwarn):
+    cb = ClosedLoopCheckpoint(dirpath=tmp_path / "ck", monitor="train/loss", save_top_k=0)  # saving off on purpose
+    _fit(tmp_path, _ForcedThenClosed(closed_from=0), cb)
+    assert not [w for w in recwarn if "ClosedLoopCheckpoint" in str(w.message)]
