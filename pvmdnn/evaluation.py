@@ -347,6 +347,84 @@ def replay_scores(
     return out
 
 
+def training_frame_of(labels: Tensor) -> Tensor:
+    """(B, L) labels -> (B, L) training frame that each test frame corresponds to at the training tempo.
+
+    The convention of :func:`replay_scores`: the segment holding the home frame 0 maps test frame t
+    to training frame t; a later segment maps its first frame to training frame 1.
+    """
+    return segment_offsets(labels) + (segment_index(labels) > 0).long()
+
+
+def state_distances(
+    generated: dict[str, Tensor], activations: dict[str, Tensor], labels: Tensor, skip: int = 0
+) -> dict[str, dict[str, float]]:
+    """How near a condition's states come to the network's own trajectory of the primitive it observes.
+
+    Test step t (input frame t) is matched to step φ of the generated trajectories, φ the training
+    frame of test frame t (:func:`training_frame_of`). Per layer, with v the activations and
+    d(a, b) = sqrt(mean_i (a_i - b_i)^2):
+
+    * ``true``: d(v^t, v_gen[p, φ]), p the step's labelled primitive;
+    * ``nearest_other``: min over the other primitives q of d(v^t, v_gen[q, φ]);
+    * ``spread``: d(v_gen[p, φ], v_gen[q, φ]) averaged over the pairs p != q: how far apart the
+      network's own trajectories of two primitives are at that step;
+
+    each averaged over the scored steps (at least ``skip`` steps into their segment, φ inside the
+    generated trajectories). ``true`` well below ``spread`` means the condition runs the layer along
+    the network's own trajectory of the observed primitive; ``true`` near ``spread`` means its states
+    are no nearer that trajectory than another primitive's, whatever the outputs fit. Matching by φ
+    assumes the training tempo: on time-warped test sequences (``time_jitter`` > 0) ``true`` also
+    measures the warp.
+
+    Args:
+        generated: Layer -> v (N, T, ...) of closed-loop generation of the N training primitives from
+            their learned initial states, in the order the labels index (Experiment 1's rollout).
+        activations: Layer -> v (B, T', ...) recorded during a condition (``ERSResult.activations``).
+        labels: (B, L) primitive label of every test frame, L > T'.
+        skip: Leave out the first ``skip`` steps of every segment (e.g. the ERS window).
+
+    Returns:
+        Layer (present in both mappings) -> ``{"true", "nearest_other", "spread", "steps"}``.
+
+    Raises:
+        ValueError: If a label is missing or does not index a generated trajectory, or if no step is scored.
+    """
+    layers = [k for k in generated if k in activations]
+    if not layers:
+        raise ValueError(f"state_distances: no layer in both {sorted(generated)} and {sorted(activations)}")
+    n_gen, t_gen = generated[layers[0]].shape[:2]
+    if labels.min() < 0 or labels.max() >= n_gen:
+        raise ValueError(
+            f"state_distances needs the primitive label of every test step in 0..{n_gen - 1}, got labels in "
+            f"{int(labels.min())}..{int(labels.max())}"
+        )
+    steps = activations[layers[0]].shape[1]
+    phase = training_frame_of(labels)[:, :steps]  # (B, T')
+    scored = (phase < t_gen) & (segment_offsets(labels)[:, :steps] >= skip)  # (B, T')
+    if not bool(scored.any()):
+        raise ValueError(f"state_distances: no step is scored (skip={skip}, {steps} steps)")
+    phi, true = phase[scored], labels[:, :steps][scored]  # (M,)
+    others = torch.ones(n_gen, n_gen, dtype=torch.bool).fill_diagonal_(False)
+    out = {}
+    for k in layers:
+        gen = generated[k].detach().flatten(2).double()  # (N, T, D)
+        act = activations[k].detach().flatten(2).double()[scored]  # (M, D)
+        dist = (gen[:, phi] - act).pow(2).mean(-1).sqrt()  # (N, M)
+        m = torch.arange(dist.shape[1])
+        d_true = dist[true, m]
+        dist[true, m] = math.inf
+        pair = torch.cdist(gen.transpose(0, 1), gen.transpose(0, 1)) / math.sqrt(gen.shape[2])  # (T, N, N)
+        spread = pair[:, others].mean(-1)  # (T,)
+        out[k] = {
+            "true": float(d_true.mean()),
+            "nearest_other": float(dist.min(0).values.mean()),
+            "spread": float(spread[phi].mean()),
+            "steps": int(scored.sum()),
+        }
+    return out
+
+
 def scores_by_segment(result: ERSResult, batch: dict[str, Tensor], codec: SoftmaxCodec) -> dict[str, list[float]]:
     """Vision MSE and joint RMSE of a condition on each segment of the test sequences separately.
 

@@ -1,7 +1,7 @@
 """Reproduce the paper's experiments from a trained run and write ``docs/results.md`` with figures.
 
     python scripts/report.py --run runs/quick/version_0 [--ckpt best|last|PATH] [--out docs] \
-        [--window 30 --iterations 50 --lr 0.1] [--steps N] [--fit_seconds S]
+        [--window 30 --iterations 50 --lr 0.1] [--steps N] [--fit_seconds S] [LightningCLI overrides]
 
 Experiment 1: closed-loop generation from every primitive's learned initial state (vision MSE
 per pixel against a mean-frame predictor, joint RMSE), Fig. 2b (generated vs. recorded joints
@@ -9,6 +9,9 @@ and frames) and Fig. 2c (PCA of the V_S / P_S initial states with the gesture ty
 Experiment 2: ERS minimising the visual / proprioceptive error against visual / proprioceptive
 entrainment on the simulated ERS test sequences, with cross-modal recall and recognition
 scores, Fig. 3 and Fig. 4 analogues. Every number is written to ``<out>/results.json`` too.
+Other arguments override the run's config.yaml as on the LightningCLI, e.g.
+``--data.init_args.time_jitter 0`` (test sequences without the time warp) or
+``--model.init_args.ers.unoptimised_start '{vision: carry, motor: neutral}'``.
 """
 
 from __future__ import annotations
@@ -41,6 +44,7 @@ from pvmdnn.evaluation import (  # noqa: E402
     scores_by_segment,
     segment_start_scores,
     slow_layer_stats,
+    state_distances,
     swap_recovery,
 )
 from pvmdnn.network import SLOW_LAYERS  # noqa: E402
@@ -155,6 +159,28 @@ def segment_start_lines(r: dict) -> list[str]:
     return [*lines, ""]
 
 
+def state_distance_lines(r: dict) -> list[str]:
+    """How near each condition's states come to the network's own trajectory of the observed primitive."""
+    if "state_distances" not in r:
+        return []
+    layers = list(next(iter(r["state_distances"].values())))
+    lines = [
+        "Where each condition runs the network (`state_distances`): the RMS distance of a layer's activations",
+        "to the network's own closed-loop trajectory of the step's primitive at the same step of it (true), to",
+        "the nearest other primitive's (other), and how far apart two primitives' trajectories are there",
+        "(spread). True well below spread: the condition follows the network's own trajectory of the observed",
+        "primitive; true near spread: its states are as far from it as from another primitive's. Steps are",
+        "matched at the training tempo, so on time-warped test sequences true also measures the warp.",
+        "",
+        "| condition | " + " | ".join(f"{k}: true / other / spread" for k in layers) + " |",
+        "|---|" + "---|" * len(layers),
+    ]
+    for c, v in r["state_distances"].items():
+        cells = [f"{v[k]['true']:.3g} / {v[k]['nearest_other']:.3g} / {v[k]['spread']:.3g}" for k in layers]
+        lines.append(f"| {c} | {' | '.join(cells)} |")
+    return [*lines, ""]
+
+
 def write_markdown(path: Path, r: dict, argv: list[str]) -> None:
     """The report: every number below comes from ``results.json`` of the same command."""
     e1, e2, ers = r["experiment1"], r["experiment2"], r["ers"]
@@ -254,6 +280,7 @@ def write_markdown(path: Path, r: dict, argv: list[str]) -> None:
         *replay_lines(r, e2),
         *segment_lines(r),
         *segment_start_lines(r),
+        *state_distance_lines(r),
         "![ERS vision](fig3_ers_vision.png)",
         "",
         "![ERS motor](fig3_ers_motor.png)",
@@ -279,14 +306,13 @@ def main(argv: list[str] | None = None) -> dict:
         action="store_true",
         help="also run each later primitive of the test sequences as a fresh sequence (costs about 3/4 more ERS)",
     )
-    opts = p.parse_args(argv)
+    opts, overrides = p.parse_known_args(argv)
     run = Path(opts.run)
     ckpt = find_checkpoint(run, opts.ckpt)
     out = Path(opts.out)
     out.mkdir(parents=True, exist_ok=True)
-    cli = PVMDNNCLI(
-        args=["--config", str(run / "config.yaml"), "--test_after_fit", "false", "--trainer.logger", "false"]
-    )
+    base = ["--config", str(run / "config.yaml"), "--test_after_fit", "false", "--trainer.logger", "false"]
+    cli = PVMDNNCLI(args=[*base, *overrides])  # overrides after the run's config, as on the command line
     state = load_weights(cli.model, ckpt)
     model, dm = cli.model.eval(), cli.datamodule
     net, codec = model.network, model.codec
@@ -347,6 +373,11 @@ def main(argv: list[str] | None = None) -> dict:
     if bool((test["labels"] >= 0).all()):  # the yardsticks need the primitive of every step
         results["replay"] = replay_scores(train, test, opts.steps)
     results["by_segment"] = {c: scores_by_segment(res[c], test, codec) for c in CONDITIONS}
+    if bool((test["labels"] >= 0).all()):
+        results["state_distances"] = {
+            c: state_distances(rollout.activations, res[c].activations, test["labels"], config.window)
+            for c in CONDITIONS
+        }
     if opts.segment_starts:
         print("each later primitive as a fresh test sequence:", flush=True)
         results["segment_starts"] = segment_start_scores(net, codec, test, config, list(CONDITIONS))

@@ -20,7 +20,9 @@ from pvmdnn.evaluation import (
     scores_by_segment,
     segment_start_scores,
     slow_layer_stats,
+    state_distances,
     swap_recovery,
+    training_frame_of,
 )
 from pvmdnn.network import LAYERS, PROPRIO_LAYERS, VISUAL_LAYERS
 from pvmdnn.recognition import segment_index
@@ -192,6 +194,62 @@ def test_replay_scores_need_a_label_for_every_step():
     test["labels"][0, 3] = 3
     with pytest.raises(ValueError, match="0..2"):
         replay_scores(train, test)
+
+
+def replayed_states(generated: torch.Tensor, labels: torch.Tensor, steps: int, lag: int = 0) -> torch.Tensor:
+    """(B, steps, ...) states of each step's primitive at its training frame (``lag`` steps late), by loops."""
+    frame = training_frame_of(labels)
+    out = torch.zeros(labels.shape[0], steps, *generated.shape[2:], dtype=generated.dtype)
+    for b in range(labels.shape[0]):
+        for t in range(steps):
+            phi = min(max(int(frame[b, t]) - lag, 0), generated.shape[1] - 1)
+            out[b, t] = generated[int(labels[b, t]), phi]
+    return out
+
+
+def test_state_distances_are_zero_along_the_observed_primitives_own_trajectory():
+    torch.manual_seed(0)
+    train = batch_of(3, 8)  # 8 frames: generated trajectories of 7 steps
+    gen = {"VS": torch.randn(3, 7, 2, 3), "PS": torch.randn(3, 7, 4)}
+    test = concatenated_test(train, [2, 0, 1])  # 22 frames
+    labels = test["labels"]
+    acts = {k: replayed_states(g, labels, 21) for k, g in gen.items()}
+    d = state_distances(gen, acts, labels)
+    frame = training_frame_of(labels)[0, :21]
+    assert frame.tolist() == list(range(8)) + list(range(1, 8)) + list(range(1, 7))
+    scored = [t for t in range(21) if frame[t] < 7]  # the home frame that ends a segment has no generated step
+    for k, g in gen.items():
+        assert d[k]["true"] == pytest.approx(0.0, abs=1e-12)
+        assert d[k]["steps"] == len(scored)
+        # the other two primitives at the same step, and the three pairs, by hand
+        near, spread = [], []
+        for t in scored:
+            p, phi = int(labels[0, t]), int(frame[t])
+            rms = [float((g[q, phi] - g[p, phi]).pow(2).mean().sqrt()) for q in range(3)]
+            near.append(min(r for q, r in enumerate(rms) if q != p))
+            pairs = [(a, b) for a in range(3) for b in range(3) if a != b]
+            spread.append(sum(float((g[a, phi] - g[b, phi]).pow(2).mean().sqrt()) for a, b in pairs) / len(pairs))
+        assert d[k]["nearest_other"] == pytest.approx(sum(near) / len(near))
+        assert d[k]["spread"] == pytest.approx(sum(spread) / len(spread))
+        assert d[k]["nearest_other"] > 0
+
+
+def test_state_distances_see_states_that_lag_the_observed_primitive():
+    torch.manual_seed(1)
+    train = batch_of(3, 8)
+    gen = {"PS": torch.randn(3, 7, 4)}
+    labels = concatenated_test(train, [1, 2])["labels"]
+    on_time = state_distances(gen, {"PS": replayed_states(gen["PS"], labels, 14)}, labels, skip=2)
+    late = state_distances(gen, {"PS": replayed_states(gen["PS"], labels, 14, lag=1)}, labels, skip=2)
+    assert on_time["PS"]["true"] == pytest.approx(0.0, abs=1e-12)
+    assert late["PS"]["true"] > 0.1
+    assert late["PS"]["steps"] == on_time["PS"]["steps"] == (7 - 2) + (6 - 2)  # skip drops 2 steps per segment
+    with pytest.raises(ValueError, match="no step is scored"):
+        state_distances(gen, {"PS": replayed_states(gen["PS"], labels, 14)}, labels, skip=20)
+    bad = labels.clone()
+    bad[0, 3] = 5
+    with pytest.raises(ValueError, match="0..2"):
+        state_distances(gen, {"PS": replayed_states(gen["PS"], labels, 14)}, bad)
 
 
 def test_segment_index_counts_runs_of_one_label():

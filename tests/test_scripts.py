@@ -86,6 +86,8 @@ def test_report_script_writes_results_and_figures(run_dir, tmp_path):
             "--steps",
             "10",
             "--segment_starts",
+            "--model.init_args.ers.unoptimised_start",
+            "{vision: carry, motor: neutral}",  # an override of the run's config, as on the LightningCLI
         ]
     )
     results = json.loads((tmp_path / "results.json").read_text())
@@ -108,3 +110,8 @@ def test_report_script_writes_results_and_figures(run_dir, tmp_path):
     assert set(results["segment_starts"][0]) == set(CONDITIONS) and " fresh" in md
     for fig in ("fig2b_joints.png", "fig2c_pca_VS.png", "fig3_ers_vision.png", "fig4_ers_vision.png"):
         assert fig in md and (tmp_path / fig).is_file()
+    assert results["ers"]["unoptimised_start"] == {"vision": "carry", "motor": "neutral"}
+    dist = results["state_distances"]
+    assert set(dist) == set(CONDITIONS) and set(dist["ers_motor"]) == {"VS", "PS", "PF"}
+    assert all(d["steps"] > 0 and d["spread"] > 0 for d in dist["ers_vision"].values())
+    assert "state_distances" in md and "| entrain_motor |" in md
