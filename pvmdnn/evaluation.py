@@ -394,6 +394,8 @@ def state_distances(
     if not layers:
         raise ValueError(f"state_distances: no layer in both {sorted(generated)} and {sorted(activations)}")
     n_gen, t_gen = generated[layers[0]].shape[:2]
+    if n_gen < 2:
+        raise ValueError(f"state_distances needs the trajectories of at least 2 primitives, got {n_gen}")
     if labels.min() < 0 or labels.max() >= n_gen:
         raise ValueError(
             f"state_distances needs the primitive label of every test step in 0..{n_gen - 1}, got labels in "
@@ -405,13 +407,18 @@ def state_distances(
     if not bool(scored.any()):
         raise ValueError(f"state_distances: no step is scored (skip={skip}, {steps} steps)")
     phi, true = phase[scored], labels[:, :steps][scored]  # (M,)
-    others = torch.ones(n_gen, n_gen, dtype=torch.bool).fill_diagonal_(False)
     out = {}
     for k in layers:
+        if generated[k].shape[2:] != activations[k].shape[2:]:
+            raise ValueError(
+                f"state_distances: layer {k} is {tuple(generated[k].shape[2:])} in the generated trajectories "
+                f"but {tuple(activations[k].shape[2:])} in the condition's activations"
+            )
         gen = generated[k].detach().flatten(2).double()  # (N, T, D)
         act = activations[k].detach().flatten(2).double()[scored]  # (M, D)
         dist = (gen[:, phi] - act).pow(2).mean(-1).sqrt()  # (N, M)
-        m = torch.arange(dist.shape[1])
+        m = torch.arange(dist.shape[1], device=dist.device)
+        others = ~torch.eye(n_gen, dtype=torch.bool, device=gen.device)
         d_true = dist[true, m]
         dist[true, m] = math.inf
         pair = torch.cdist(gen.transpose(0, 1), gen.transpose(0, 1)) / math.sqrt(gen.shape[2])  # (T, N, N)

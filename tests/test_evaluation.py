@@ -250,6 +250,8 @@ def test_state_distances_see_states_that_lag_the_observed_primitive():
     bad[0, 3] = 5
     with pytest.raises(ValueError, match="0..2"):
         state_distances(gen, {"PS": replayed_states(gen["PS"], labels, 14)}, bad)
+    with pytest.raises(ValueError, match="layer PS is"):
+        state_distances(gen, {"PS": torch.zeros(1, 14, 5)}, labels)
 
 
 def test_segment_index_counts_runs_of_one_label():
