@@ -21,6 +21,7 @@ import dataclasses
 import json
 import os
 import platform
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -197,7 +198,7 @@ def write_markdown(path: Path, r: dict, argv: list[str]) -> None:
         "Regenerate this page with:",
         "",
         "```bash",
-        "python scripts/report.py " + " ".join(argv),
+        "python scripts/report.py " + shlex.join(argv),
         "```",
         "",
         "## Experiment 1: closed-loop generation from the learned initial states",
@@ -370,10 +371,9 @@ def main(argv: list[str] | None = None) -> dict:
         net, codec, test, config, target, list(CONDITIONS), opts.steps, progress, record=("VS", "PS", "PF")
     )
     results["experiment2"] = scores
-    if bool((test["labels"] >= 0).all()):  # the yardsticks need the primitive of every step
-        results["replay"] = replay_scores(train, test, opts.steps)
     results["by_segment"] = {c: scores_by_segment(res[c], test, codec) for c in CONDITIONS}
-    if bool((test["labels"] >= 0).all()):
+    if bool((test["labels"] >= 0).all()):  # the yardsticks and the distances need the primitive of every step
+        results["replay"] = replay_scores(train, test, opts.steps)
         results["state_distances"] = {
             c: state_distances(rollout.activations, res[c].activations, test["labels"], config.window)
             for c in CONDITIONS

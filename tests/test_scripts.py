@@ -115,3 +115,4 @@ def test_report_script_writes_results_and_figures(run_dir, tmp_path):
     assert set(dist) == set(CONDITIONS) and set(dist["ers_motor"]) == {"VS", "PS", "PF"}
     assert all(d["steps"] > 0 and d["spread"] > 0 for d in dist["ers_vision"].values())
     assert "state_distances" in md and "| entrain_motor |" in md
+    assert "unoptimised_start '{vision: carry, motor: neutral}'" in md  # the page's command can be pasted as is
