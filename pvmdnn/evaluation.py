@@ -290,6 +290,16 @@ def recognition_scores(
     }
 
 
+def training_frame_of(labels: Tensor) -> Tensor:
+    """(B, L) labels -> (B, L) training frame that each test frame corresponds to at the training tempo.
+
+    The segment holding the home frame 0 maps test frame t to training frame t; a later segment maps
+    its first frame to training frame 1 (training frame 0 is the home posture, which the previous
+    segment ends in). Used by :func:`replay_scores` and :func:`state_distances`.
+    """
+    return segment_offsets(labels) + (segment_index(labels) > 0).long()
+
+
 def replay_scores(
     train: dict[str, Tensor], test: dict[str, Tensor], steps: int | None = None
 ) -> dict[str, dict[str, float]]:
@@ -329,9 +339,7 @@ def replay_scores(
             f"{int(labels.min())}..{int(labels.max())}"
         )
     L = labels.shape[1]
-    offset = segment_offsets(labels)  # (B, L)
-    later = segment_index(labels) > 0  # segments after the one holding the home frame 0
-    frame = (offset + later.long()).clamp(max=length - 1)  # training frame of every test step
+    frame = training_frame_of(labels).clamp(max=length - 1)  # training frame of every test step, (B, L)
     mean_v, mean_j = train["vision"].mean(1), train["joints"].mean(1)  # (N, H, W), (N, D)
     predictors = {
         "replay": (train["vision"][labels, frame], train["joints"][labels, frame]),
@@ -345,15 +353,6 @@ def replay_scores(
             "joint_rmse_deg": float((j[:, 1 : n + 1] - test["joints"][:, 1 : n + 1]).pow(2).mean().sqrt()),
         }
     return out
-
-
-def training_frame_of(labels: Tensor) -> Tensor:
-    """(B, L) labels -> (B, L) training frame that each test frame corresponds to at the training tempo.
-
-    The convention of :func:`replay_scores`: the segment holding the home frame 0 maps test frame t
-    to training frame t; a later segment maps its first frame to training frame 1.
-    """
-    return segment_offsets(labels) + (segment_index(labels) > 0).long()
 
 
 def state_distances(
