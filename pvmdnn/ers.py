@@ -126,6 +126,14 @@ class ERSConfig:
             ``intention_dropout``, or reset mid-sequence with ``pathway_reset``). Either one value for
             every condition or a mapping modality -> value (``{"vision": "carry", "motor": "neutral"}``;
             a modality left out carries), as for ``layers``.
+        start_layers: The layers optimised while the window still begins at the sequence start
+            (s = 0, time steps t <= W), where every layer starts from the neutral u = 0; ``None``
+            (default): the same as ``layers``. Same format as ``layers``; a modality left out
+            uses its ``layers``, and each modality's list must be a subset of its ``layers``.
+            E.g. ``layers: {motor: [VS, PF, PM, PS]}`` with ``start_layers: {motor: [PF, PM, PS]}``
+            leaves the neutral V_S of the first window to the lateral
+            kernels (which training with ``intention_dropout`` taught to start the visual pathway
+            from P_S) and lets the joints' error move V_S only once the window slides.
     """
 
     window: int = 30
@@ -140,6 +148,7 @@ class ERSConfig:
     unobserved_first_input: Literal["prediction", "observation"] = "prediction"
     layers: tuple[str, ...] | dict[str, tuple[str, ...]] = LAYERS
     unoptimised_start: Literal["carry", "neutral"] | dict[str, Literal["carry", "neutral"]] = "carry"
+    start_layers: tuple[str, ...] | dict[str, tuple[str, ...]] | None = None
 
     def __post_init__(self) -> None:
         self.window = _integer_at_least("ers.window (W)", self.window, 1)
@@ -161,6 +170,15 @@ class ERSConfig:
             )
         self.layers = self._per_modality("ers.layers", self.layers, self._layer_list)
         self.unoptimised_start = self._per_modality("ers.unoptimised_start", self.unoptimised_start, self._start)
+        if self.start_layers is not None:
+            self.start_layers = self._per_modality("ers.start_layers", self.start_layers, self._layer_list)
+            for m in MODALITIES:
+                extra = [k for k in self.start_layers_for(m) if k not in self.layers_for(m)]
+                if extra:
+                    raise ValueError(
+                        f"ers.start_layers ({m}) must be a subset of ers.layers ({m}: {list(self.layers_for(m))}): "
+                        f"{extra} would be optimised at the sequence start only"
+                    )
         if self.unobserved_first_input not in ("prediction", "observation"):
             raise ValueError(
                 f"ers.unobserved_first_input must be 'prediction' or 'observation', got {self.unobserved_first_input!r}"
@@ -197,6 +215,14 @@ class ERSConfig:
             return self.layers.get(modality, LAYERS)
         return self.layers
 
+    def start_layers_for(self, modality: str) -> tuple[str, ...]:
+        """The layers optimised when ``modality``'s error is minimised while the window starts at s = 0."""
+        if self.start_layers is None:
+            return self.layers_for(modality)
+        if isinstance(self.start_layers, dict):
+            return self.start_layers.get(modality, self.layers_for(modality))
+        return self.start_layers
+
     def start_for(self, modality: str) -> str:
         """``"carry"`` or ``"neutral"``: where ``modality``'s condition starts the layers it does not optimise."""
         if isinstance(self.unoptimised_start, dict):
@@ -205,8 +231,8 @@ class ERSConfig:
 
     @property
     def optimised_layers(self) -> tuple[str, ...]:
-        """Every layer that some modality optimises, in :data:`LAYERS` order."""
-        chosen = {k for m in MODALITIES for k in self.layers_for(m)}
+        """Every layer that some modality optimises (at the sequence start or later), in :data:`LAYERS` order."""
+        chosen = {k for m in MODALITIES for k in (*self.layers_for(m), *self.start_layers_for(m))}
         return tuple(k for k in LAYERS if k in chosen)
 
     def modality_weights(self, modality: str) -> tuple[float, float]:
@@ -346,27 +372,28 @@ class ErrorRegression:
             w = like.new_tensor([cfg.modality_weights(m) for m in names])
         return w.contiguous()
 
-    def layer_masks(self, w: Tensor, params: dict[str, Tensor]) -> dict[str, Tensor]:
+    def layer_masks(self, w: Tensor, params: dict[str, Tensor], at_start: bool = False) -> dict[str, Tensor]:
         """layer -> (B, 1, ...) 0/1: whether element b's condition optimises the layer (see ``ERSConfig.layers``).
 
         Only the optimised layers that some element does not optimise; empty when one list of layers
-        serves every condition.
+        serves every condition. ``at_start``: for a window that starts at s = 0
+        (``ERSConfig.start_layers``).
         """
-        cfg = self.config
-        if not isinstance(cfg.layers, dict):
-            return {}
-        optimised = set(cfg.optimised_layers)
-        return {k: m for k, m in self.optimised_masks(w, params).items() if k in optimised and not bool(m.all())}
+        optimised = set(self.config.optimised_layers)
+        masks = self.optimised_masks(w, params, at_start)
+        return {k: m for k, m in masks.items() if k in optimised and not bool(m.all())}
 
-    def optimised_masks(self, w: Tensor, params: dict[str, Tensor]) -> dict[str, Tensor]:
+    def optimised_masks(self, w: Tensor, params: dict[str, Tensor], at_start: bool = False) -> dict[str, Tensor]:
         """layer -> (B, 1, ...) 0/1: whether element b's condition optimises the layer, for every layer.
 
         An element's condition follows from its (w_V, w_P): vision only, proprioception only, or both.
+        ``at_start``: for a window that starts at s = 0 (``ERSConfig.start_layers``).
         """
         cfg = self.config
         names = self.condition_names(w)
+        chosen = cfg.start_layers_for if at_start else cfg.layers_for
         return {
-            k: w.new_tensor([float(k in cfg.layers_for(m)) for m in names]).view(-1, *([1] * (x.dim() - 1)))
+            k: w.new_tensor([float(k in chosen(m)) for m in names]).view(-1, *([1] * (x.dim() - 1)))
             for k, x in params.items()
         }
 
@@ -526,7 +553,8 @@ class ErrorRegression:
         params = {
             k: x.detach().clone().requires_grad_(k in optimised) for k, x in net.neutral_initial_internal(batch).items()
         }
-        grad_masks = self.layer_masks(w, params)
+        grad_masks = self.layer_masks(w, params)  # windows that slide (s > 0)
+        start_masks = self.layer_masks(w, params, at_start=True)  # windows at the sequence start (s = 0)
         # Layers restarted from neutral at every window start (ERSConfig.unoptimised_start): (B, 1, ...) 0/1 to keep.
         restart = self.restart_masks(w, params)
         observed = (w > 0).view(batch, 2, 1, 1)  # [:, 0] masks (B, H, W) frames, [:, 1] (B, D, S) codes
@@ -561,7 +589,16 @@ class ErrorRegression:
             clean_m = torch.where(observed[:, 1, None], target_m, 0.0)  # (B, n, D, S)
             if n > 0:
                 err0[:, t] = self.optimise_window(
-                    params, optimizer, s, v_in, m_in, clean_v, clean_m, w, t, grad_masks=grad_masks
+                    params,
+                    optimizer,
+                    s,
+                    v_in,
+                    m_in,
+                    clean_v,
+                    clean_m,
+                    w,
+                    t,
+                    grad_masks=start_masks if s == 0 else grad_masks,
                 )
             with torch.no_grad():
                 # The optimised window, continued one step: output n predicts frame t+1.

@@ -246,6 +246,10 @@ def test_entrainment_uses_only_the_named_modality(trained, modality, external, c
         ({"layers": ("VS", "VX")}, "layers"),
         ({"layers": {"touch": ("VS",)}}, "layers"),
         ({"layers": {"motor": ()}}, "layers.motor"),
+        ({"start_layers": ("VS", "VX")}, "start_layers"),
+        ({"start_layers": {"touch": ("VS",)}}, "start_layers"),
+        ({"layers": {"motor": ("PF", "PM", "PS")}, "start_layers": {"motor": ("VS", "PS")}}, "start_layers"),
+        ({"layers": ("VS", "PS"), "start_layers": ("VF",)}, "start_layers"),
     ],
 )
 def test_config_validation(kwargs, key):
@@ -386,3 +390,36 @@ def test_unoptimised_start_per_modality(trained):
     assert torch.equal(mixed.final_window_initial["VS"][1], torch.zeros_like(mixed.final_window_initial["VS"][1]))
     assert mixed.final_window_initial["PS"][0].abs().sum() > 0
     assert ERSConfig(unoptimised_start={"motor": "neutral"}).start_for("vision") == "carry"
+
+
+def test_start_layers_hold_layers_back_until_the_window_slides(trained):
+    """start_layers {motor: PF, PM, PS} with layers {motor: VS, PF, PM, PS}: V_S joins once s > 0."""
+    net, vision, motor = trained
+    net = copy.deepcopy(net).double()
+    v, m = vision[:1].double(), motor[:1].double()
+    full = ("VS", "PF", "PM", "PS")
+    config = small_config(layers={"motor": full}, start_layers={"motor": ("PF", "PM", "PS")})
+    assert config.start_layers_for("motor") == ("PF", "PM", "PS")
+    assert config.start_layers_for("vision") == config.layers_for("vision")  # left out: its layers
+    steps = 8  # W = 3: windows start at s = 0 for t <= 3, then slide five times
+    held = ErrorRegression(net, config).run(v, m, steps=steps, modality="motor")
+    without = ErrorRegression(net, small_config(layers=("PF", "PM", "PS"))).run(v, m, steps=steps, modality="motor")
+    always = ErrorRegression(net, small_config(layers=full)).run(v, m, steps=steps, modality="motor")
+    # While s = 0 it is exactly the run that never optimises V_S ...
+    torch.testing.assert_close(held.vision[:, :4], without.vision[:, :4], rtol=0, atol=1e-12)
+    torch.testing.assert_close(held.motor[:, :4], without.motor[:, :4], rtol=0, atol=1e-12)
+    assert not torch.allclose(always.vision[:, 1:4], without.vision[:, 1:4])
+    # ... and once the window slides, V_S is optimised as well.
+    assert not torch.allclose(held.vision[:, 5:], without.vision[:, 5:])
+    assert not torch.allclose(held.vision[:, 5:], always.vision[:, 5:])
+    early = ErrorRegression(net, config).run(v, m, steps=4, modality="motor").final_window_initial
+    assert torch.equal(early["VS"], torch.zeros_like(early["VS"]))  # U_0 of V_S stays neutral at s = 0
+    assert early["PS"].abs().sum() > 0
+    # One batch with the vision condition: each element as if run alone.
+    both = ErrorRegression(
+        net,
+        small_config(layers={"vision": ("VF", "VM", "VS"), "motor": full}, start_layers={"motor": ("PF", "PM", "PS")}),
+    ).run(v.expand(2, -1, -1, -1), m.expand(2, -1, -1, -1), steps=steps, modality=["vision", "motor"])
+    torch.testing.assert_close(both.vision[1:], held.vision, rtol=0, atol=1e-10)
+    alone = ErrorRegression(net, small_config(layers=("VF", "VM", "VS"))).run(v, m, steps=steps, modality="vision")
+    torch.testing.assert_close(both.vision[:1], alone.vision, rtol=0, atol=1e-10)
