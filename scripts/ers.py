@@ -39,6 +39,12 @@ def parse(argv: list[str] | None) -> tuple[argparse.Namespace, list[str]]:
     p.add_argument("--iterations", type=int, default=50)
     p.add_argument("--lr", type=float, default=0.1)
     p.add_argument("--layers", nargs="+", default=None, help="layers whose U_{t-W} ERS optimises (default: all)")
+    p.add_argument(
+        "--start_layers",
+        nargs="+",
+        default=None,
+        help="of those, the layers optimised while the window starts at the sequence start (default: --layers)",
+    )
     p.add_argument("--steps", type=int, default=None, help="ERS time steps (default: the whole sequence)")
     p.add_argument("--out", default="ers_out")
     return p.parse_known_args(argv)
@@ -69,6 +75,7 @@ def main(argv: list[str] | None = None) -> dict:
         iterations=opts.iterations,
         lr=opts.lr,
         **({"layers": tuple(opts.layers)} if opts.layers else {}),
+        **({"start_layers": tuple(opts.start_layers)} if opts.start_layers else {}),
     )
     train = dm.training_batch()
     target = recognition_target(net, train, dm.sequence_info["gesture"], layers=("VS", "PS"))

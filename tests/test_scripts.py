@@ -70,6 +70,19 @@ def test_ers_script_writes_figures_and_a_gif(run_dir, tmp_path, capsys):
     assert gif.n_frames > 1 and gif.size[0] == 2 * gif.size[1] * 32 // 24  # observed | predicted
 
 
+def test_ers_script_passes_layers_and_start_layers(run_dir, tmp_path):
+    def run(*extra: str) -> dict:
+        base = ["--config", str(run_dir / "config.yaml"), "--ckpt_path", str(run_dir / "checkpoints" / "last.ckpt")]
+        base += ["--condition", "ers_motor", "--window", "3", "--iterations", "2", "--steps", "8"]
+        return load_script("ers").main([*base, "--out", str(tmp_path), *extra])
+
+    layers = run("--layers", "VS", "PF", "PM", "PS")
+    held = run("--layers", "VS", "PF", "PM", "PS", "--start_layers", "PF", "PM", "PS")
+    assert held["vision_mse"] != layers["vision_mse"]  # V_S left alone while the window starts at s = 0
+    with pytest.raises(ValueError, match="start_layers"):
+        run("--layers", "PF", "PM", "PS", "--start_layers", "VS")
+
+
 def test_report_script_writes_results_and_figures(run_dir, tmp_path):
     load_script("report").main(
         [
