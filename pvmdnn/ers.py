@@ -231,8 +231,8 @@ class ERSConfig:
 
     @property
     def optimised_layers(self) -> tuple[str, ...]:
-        """Every layer that some modality optimises (at the sequence start or later), in :data:`LAYERS` order."""
-        chosen = {k for m in MODALITIES for k in (*self.layers_for(m), *self.start_layers_for(m))}
+        """Every layer that some modality optimises, in :data:`LAYERS` order (``start_layers`` are a subset)."""
+        chosen = {k for m in MODALITIES for k in self.layers_for(m)}
         return tuple(k for k in LAYERS if k in chosen)
 
     def modality_weights(self, modality: str) -> tuple[float, float]:
