@@ -376,7 +376,7 @@ class ErrorRegression:
         """layer -> (B, 1, ...) 0/1: whether element b's condition optimises the layer (see ``ERSConfig.layers``).
 
         Only the optimised layers that some element does not optimise; empty when one list of layers
-        serves every condition. ``at_start``: for a window that starts at s = 0
+        serves every condition (at the start too). ``at_start``: for a window that starts at s = 0
         (``ERSConfig.start_layers``).
         """
         optimised = set(self.config.optimised_layers)
@@ -588,17 +588,9 @@ class ErrorRegression:
             clean_v = torch.where(observed[:, 0, None], target_v, 0.0)  # (B, n, H, W)
             clean_m = torch.where(observed[:, 1, None], target_m, 0.0)  # (B, n, D, S)
             if n > 0:
+                masks = start_masks if s == 0 else grad_masks
                 err0[:, t] = self.optimise_window(
-                    params,
-                    optimizer,
-                    s,
-                    v_in,
-                    m_in,
-                    clean_v,
-                    clean_m,
-                    w,
-                    t,
-                    grad_masks=start_masks if s == 0 else grad_masks,
+                    params, optimizer, s, v_in, m_in, clean_v, clean_m, w, t, grad_masks=masks
                 )
             with torch.no_grad():
                 # The optimised window, continued one step: output n predicts frame t+1.
