@@ -1,0 +1,29 @@
+# Overlay after quick.yaml and recall_vision.yaml: "D-long" of docs/results.md, four times quick.yaml's
+# training with visual resets beside recall_vision.yaml's proprioceptive swaps, and the ERS that recalls
+# the frames from the joints at half of proprioceptive entrainment's error (section "Holding V_S back in
+# the first window"); about 1.5 hours on the 2-core machine:
+#   python scripts/fit.py --config configs/quick.yaml --config configs/recall_vision.yaml --config configs/recall_joints_long.yaml
+trainer:
+  max_epochs: 3600               # four times quick.yaml's 900
+  max_time: "00:02:05:00"
+  check_val_every_n_epoch: 200
+  logger:
+    class_path: lightning.pytorch.loggers.TensorBoardLogger
+    init_args:
+      save_dir: runs
+      name: recall_joints_long
+model:
+  class_path: pvmdnn.lightning_module.PVMDNNModule
+  init_args:
+    lr_scheduler:                # the cosine schedule and the teacher forcing stretched to match
+      class_path: torch.optim.lr_scheduler.CosineAnnealingLR
+      init_args: {T_max: 3600, eta_min: 0.0001}
+    teacher_forcing_epochs: 1800
+    pathway_reset: 0.5           # the other half of the sequences: the visual pathway reset to neutral mid-sequence,
+    aid_pathways: {pathway_swap: proprioceptive, pathway_reset: visual}   # so it must follow P_S back
+    ers:                         # W = 30 (the paper's), 10 iterations (make fit's)
+      window: 30
+      iterations: 10
+      lr: 0.1
+      layers: {vision: [VF, VM, VS], motor: [VS, PF, PM, PS]}   # ERS on the joints moves V_S too...
+      start_layers: {motor: [PF, PM, PS]}                       # ...but only once its window leaves t = 0
