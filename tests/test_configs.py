@@ -83,16 +83,16 @@ def test_the_recall_from_vision_overlay_changes_only_its_recipe():
 
 
 def test_the_long_recall_overlay_is_recall_vision_four_times_longer_with_visual_resets():
-    """configs/recall_joints_long.yaml: D-long of docs/results.md, stacked on quick.yaml + recall_vision.yaml."""
+    """configs/recall_long.yaml: C-long of docs/results.md, stacked on quick.yaml + recall_vision.yaml."""
     stack = ["quick.yaml", "recall_vision.yaml"]
     args = [a for name in stack for a in ("--config", str(ROOT / "configs" / name))]
     base = ParseOnlyCLI(args=args).config
-    cli = ParseOnlyCLI(args=[*args, "--config", str(ROOT / "configs" / "recall_joints_long.yaml")]).config
+    cli = ParseOnlyCLI(args=[*args, "--config", str(ROOT / "configs" / "recall_long.yaml")]).config
     model, ref = cli.model.init_args, base.model.init_args
     assert cli.trainer.max_epochs == model.lr_scheduler.init_args.T_max == 3600
     assert model.lr_scheduler.init_args.eta_min == ref.lr_scheduler.init_args.eta_min
     assert model.teacher_forcing_epochs == 1800 and cli.trainer.check_val_every_n_epoch == 200
-    assert model.pathway_reset == 0.5 and model.pathway_swap == ref.pathway_swap == 0.5
+    assert model.pathway_reset == 0.3 and model.pathway_swap == ref.pathway_swap == 0.5
     assert dict(model.aid_pathways) == {"pathway_swap": "proprioceptive", "pathway_reset": "visual"}
     assert (model.ers.window, model.ers.iterations, model.ers.lr) == (30, 10, 0.1)
     assert {k: list(v) for k, v in model.ers.layers.items()} == {
@@ -104,7 +104,7 @@ def test_the_long_recall_overlay_is_recall_vision_four_times_longer_with_visual_
     for key in set(vars(ref)) - changed:
         assert model[key] == ref[key], key
     assert cli.data == base.data and cli.seed_everything == base.seed_everything
-    assert cli.trainer.logger.init_args.name == "recall_joints_long"
+    assert cli.trainer.logger.init_args.name == "recall_long"
 
 
 @pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.name)

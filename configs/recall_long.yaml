@@ -1,8 +1,11 @@
-# Overlay after quick.yaml and recall_vision.yaml: "D-long" of docs/results.md, four times quick.yaml's
-# training with visual resets beside recall_vision.yaml's proprioceptive swaps, and the ERS that recalls
-# the frames from the joints at half of proprioceptive entrainment's error (section "Holding V_S back in
-# the first window"); about 1.5 hours on the 2-core machine:
-#   python scripts/fit.py --config configs/quick.yaml --config configs/recall_vision.yaml --config configs/recall_joints_long.yaml
+# Overlay after quick.yaml and recall_vision.yaml: "C-long" of docs/results.md, four times quick.yaml's
+# training with visual resets beside recall_vision.yaml's proprioceptive swaps, and the ERS setting that
+# recalls the frames from the joints (section "Holding V_S back in the first window"); on test sequences
+# without the time warp it meets both recall targets (section "C-long in one command"). About an hour
+# on the 2-core machine:
+#   python scripts/fit.py --config configs/quick.yaml --config configs/recall_vision.yaml --config configs/recall_long.yaml
+# ("D-long", which recalls the frames from the joints on the default test sequences too: add
+#  --model.init_args.pathway_reset 0.5)
 trainer:
   max_epochs: 3600               # four times quick.yaml's 900
   max_time: "00:02:05:00"
@@ -11,7 +14,7 @@ trainer:
     class_path: lightning.pytorch.loggers.TensorBoardLogger
     init_args:
       save_dir: runs
-      name: recall_joints_long
+      name: recall_long
 model:
   class_path: pvmdnn.lightning_module.PVMDNNModule
   init_args:
@@ -19,7 +22,7 @@ model:
       class_path: torch.optim.lr_scheduler.CosineAnnealingLR
       init_args: {T_max: 3600, eta_min: 0.0001}
     teacher_forcing_epochs: 1800
-    pathway_reset: 0.5           # the other half of the sequences: the visual pathway reset to neutral mid-sequence,
+    pathway_reset: 0.3           # another 30% of the sequences: the visual pathway reset to neutral mid-sequence,
     aid_pathways: {pathway_swap: proprioceptive, pathway_reset: visual}   # so it must follow P_S back
     ers:                         # W = 30 (the paper's), 10 iterations (make fit's)
       window: 30
