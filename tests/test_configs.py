@@ -30,6 +30,11 @@ def test_ddp_overlay_sets_the_distributed_keys():
     assert cli.config.trainer.max_epochs == 40000  # the base config is kept
 
 
+def parse(*names: str):
+    """The config of ``configs/<name>`` files stacked in order (later ones overlay earlier ones)."""
+    return ParseOnlyCLI(args=[a for name in names for a in ("--config", str(ROOT / "configs" / name))]).config
+
+
 def is_overlay(path) -> bool:
     """Overlays go after a full config (configs/ddp.yaml, configs/recall.yaml); they say so on line 1."""
     return path.read_text().startswith("# Overlay")
@@ -58,15 +63,8 @@ def test_the_recall_overlay_keeps_quick_yaml_and_adds_its_aids():
 
 
 def test_the_recall_from_vision_overlay_changes_only_its_recipe():
-    quick = ParseOnlyCLI(args=["--config", str(ROOT / "configs" / "quick.yaml")]).config
-    cli = ParseOnlyCLI(
-        args=[
-            "--config",
-            str(ROOT / "configs" / "quick.yaml"),
-            "--config",
-            str(ROOT / "configs" / "recall_vision.yaml"),
-        ]
-    ).config
+    quick = parse("quick.yaml")
+    cli = parse("quick.yaml", "recall_vision.yaml")
     model, base = cli.model.init_args, quick.model.init_args
     assert model.pathway_swap == 0.5 and model.aid_pathways == "proprioceptive" and model.slow_state_penalty == 0.01
     assert list(model.proprio.tau) == [2.0, 4.0, 16.0] and list(model.proprio.units) == list(base.proprio.units)
@@ -84,10 +82,8 @@ def test_the_recall_from_vision_overlay_changes_only_its_recipe():
 
 def test_the_long_recall_overlay_is_recall_vision_four_times_longer_with_visual_resets():
     """configs/recall_long.yaml: C-long of docs/results.md, stacked on quick.yaml + recall_vision.yaml."""
-    stack = ["quick.yaml", "recall_vision.yaml"]
-    args = [a for name in stack for a in ("--config", str(ROOT / "configs" / name))]
-    base = ParseOnlyCLI(args=args).config
-    cli = ParseOnlyCLI(args=[*args, "--config", str(ROOT / "configs" / "recall_long.yaml")]).config
+    base = parse("quick.yaml", "recall_vision.yaml")
+    cli = parse("quick.yaml", "recall_vision.yaml", "recall_long.yaml")
     model, ref = cli.model.init_args, base.model.init_args
     assert cli.trainer.max_epochs == model.lr_scheduler.init_args.T_max == 3600
     assert model.lr_scheduler.init_args.eta_min == ref.lr_scheduler.init_args.eta_min
