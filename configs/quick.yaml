@@ -1,6 +1,8 @@
 # The CPU default for `make fit`: Table-1 network on the 16 MuJoCo primitives, shortened
-# training (see docs/results.md for what it reaches and why each setting differs from the paper's
-# configs/paper.yaml). ERS settings are cheaper than the paper.
+# training, plus the recall recipe of docs/results.md (P_S τ = 16, proprioceptive swaps, the slow-state
+# penalty; see there for what it reaches and why each setting differs from the paper's configs/paper.yaml).
+# ERS settings are cheaper than the paper's. Until December 16 quick.yaml lacked the recall recipe:
+# that version is configs/quick_dec16.yaml.
 seed_everything: 0
 trainer:
   max_epochs: 900                # about 18 minutes on the 2-core machine's Intel Xeon (docs/results.md)
@@ -49,9 +51,9 @@ model:
       kernels: [5, 4, 5]
       strides: [1, 2, 2]
       recurrent_kernel: 2
-    proprio:                     # Table 1, proprioceptive pathway
+    proprio:                     # Table 1, proprioceptive pathway, but for P_S's τ
       units: [30, 20, 10]
-      tau: [2.0, 4.0, 8.0]
+      tau: [2.0, 4.0, 16.0]      # P_S τ = 16, not 8: a slow layer that holds its own state against V_S
     optimizer:
       class_path: torch.optim.Adam
       init_args:
@@ -64,7 +66,18 @@ model:
     intention_dropout: 0.2       # a fifth of the sequences start one pathway neutral: it must read the other
     teacher_forcing: 0.5         # inputs half target, half prediction at first: breaks E_P's plateau
     teacher_forcing_epochs: 450  # ...falling to 0: pure closed loop, as in the paper, from epoch 450
-    ers: {window: 10, iterations: 10, lr: 0.1}   # cheaper than the paper's W=30 / 50 iterations
+    pathway_swap: 0.5            # half the sequences have their proprioceptive pathway swapped mid-sequence...
+    aid_pathways: proprioceptive # ...(only that one), so it must learn to follow V_S to the sequence's primitive
+    slow_state_penalty: 0.01     # keeps P_S out of the tanh's flat tails (it saturates without it)
+    ers:                         # W = 20, 10 iterations: cheaper than the paper's W = 30 / 50 iterations
+      window: 20
+      iterations: 10
+      lr: 0.1
+      layers:                    # the states each condition's ERS updates
+        vision: [VF, VM, VS]     # ERS on vision: the visual pathway; the proprioceptive one follows V_S
+        motor: [VS, PF, PM, PS]  # ERS on proprioception: its own pathway and V_S...
+      start_layers:              # ...but V_S only once the window has left t = 0, where V_S starts
+        motor: [PF, PM, PS]      # neutral and picks the primitive up from P_S, as trained
     test_steps: null                             # every step of the 4 ERS test sequences
     recognition_layers:          # each modality's conditions are recognised on their pathway (docs/results.md)
       vision: [VS, PS]           # the slow layers

@@ -1,6 +1,7 @@
-# Overlay: quick.yaml's schedule before December 15 (batches of 8, lr 0.005, 1200 epochs, teacher
-# forcing to epoch 600), under which the earlier runs of docs/results.md were trained:
-#   python scripts/fit.py --config configs/quick.yaml --config configs/quick_1200.yaml [overrides]
+# Overlay after quick_dec16.yaml (quick.yaml until December 16): its schedule before December 15
+# (batches of 8, lr 0.005, 1200 epochs, teacher forcing to epoch 600), under which the earlier runs of
+# docs/results.md were trained:
+#   python scripts/fit.py --config configs/quick_dec16.yaml --config configs/quick_1200.yaml [overrides]
 trainer:
   max_epochs: 1200
 model:

@@ -1,7 +1,8 @@
-# Overlay: quick.yaml's training, on the schedule quick.yaml had when this overlay was run (batches
-# of 8, lr 0.005, 1200 epochs), plus the two aids that gave the best cross-modal recall so far, and
-# ERS that infers only the observed pathway's states (docs/results.md, "Cross-modal recall"):
-#   python scripts/fit.py --config configs/quick.yaml --config configs/recall.yaml
+# Overlay after quick_dec16.yaml (quick.yaml until December 16): its training, on the schedule it had when
+# this overlay was run (batches of 8, lr 0.005, 1200 epochs), plus the two aids that gave the best
+# cross-modal recall then, and ERS that infers only the observed pathway's states (docs/results.md,
+# "Where the two pathways meet"):
+#   python scripts/fit.py --config configs/quick_dec16.yaml --config configs/recall.yaml
 trainer:
   max_time: "00:00:26:00"        # the aids cost about a fifth more per epoch than quick.yaml
   logger:

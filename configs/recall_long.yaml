@@ -1,9 +1,10 @@
-# Overlay after quick.yaml and recall_vision.yaml: "C-long" of docs/results.md, four times quick.yaml's
-# training with visual resets beside recall_vision.yaml's proprioceptive swaps, and the ERS setting that
-# recalls the frames from the joints (section "Holding V_S back in the first window"); on test sequences
-# without the time warp it meets both recall targets (section "Both recall targets on one network"). About
-# 1.5 hours on the 2-core machine (some 40 epochs a minute), and 10 minutes of trainer.test:
-#   python scripts/fit.py --config configs/quick.yaml --config configs/recall_vision.yaml --config configs/recall_long.yaml
+# Overlay after quick.yaml: "C-long" of docs/results.md, four times quick.yaml's training with visual
+# resets beside its proprioceptive swaps, and ERS at W = 30 (section "Holding V_S back in the first
+# window"); on test sequences without the time warp it meets both recall targets (section "Both recall
+# targets on one network"). About 1.5 hours on the 2-core machine (some 40 epochs a minute), and 10 minutes
+# of trainer.test:
+#   python scripts/fit.py --config configs/quick.yaml --config configs/recall_long.yaml
+# (the same config as quick_dec16.yaml + recall_vision.yaml + this overlay, the stack it was first run as)
 # ("D-long", which recalls the frames from the joints on the default test sequences too: add
 #  --model.init_args.pathway_reset 0.5)
 trainer:

@@ -1,6 +1,7 @@
-# Overlay: quick.yaml's training plus the recipe that recalls the joints from vision under ERS
-# (docs/results.md, "Recall from vision: swapping only the proprioceptive pathway"):
-#   python scripts/fit.py --config configs/quick.yaml --config configs/recall_vision.yaml
+# Overlay after quick_dec16.yaml (quick.yaml until December 16): its training plus the recipe that recalls
+# the joints from vision under ERS (docs/results.md, "Recall from vision: swapping only the proprioceptive
+# pathway"); today's quick.yaml carries this recipe, with ERS on proprioception moving V_S as well:
+#   python scripts/fit.py --config configs/quick_dec16.yaml --config configs/recall_vision.yaml
 trainer:
   max_time: "00:00:40:00"        # the same 900 epochs as quick.yaml; the aids cost a little more per epoch
   logger:

@@ -19,7 +19,7 @@ class ParseOnlyCLI(PVMDNNCLI):
 
 def test_configs_exist():
     names = {p.name for p in CONFIGS}
-    assert {"tiny.yaml", "quick.yaml", "paper.yaml", "ddp.yaml"} <= names
+    assert {"tiny.yaml", "quick.yaml", "quick_dec16.yaml", "paper.yaml", "ddp.yaml"} <= names
 
 
 def test_ddp_overlay_sets_the_distributed_keys():
@@ -41,11 +41,9 @@ def is_overlay(path) -> bool:
 
 
 def test_the_recall_overlay_keeps_quick_yaml_and_adds_its_aids():
-    quick = ParseOnlyCLI(args=["--config", str(ROOT / "configs" / "quick.yaml")]).config
-    cli = ParseOnlyCLI(
-        args=["--config", str(ROOT / "configs" / "quick.yaml"), "--config", str(ROOT / "configs" / "recall.yaml")]
-    )
-    model, base = cli.config.model.init_args, quick.model.init_args
+    quick = parse("quick_dec16.yaml")
+    cli = parse("quick_dec16.yaml", "recall.yaml")
+    model, base = cli.model.init_args, quick.model.init_args
     assert model.pathway_swap == 0.25 and model.slow_state_penalty == 0.01
     assert {k: list(v) for k, v in model.ers.layers.items()} == {
         "vision": ["VF", "VM", "VS"],
@@ -55,16 +53,16 @@ def test_the_recall_overlay_keeps_quick_yaml_and_adds_its_aids():
     for key in ("motor_weight", "intention_dropout", "teacher_forcing", "recognition_layers"):
         assert model[key] == base[key], key
     # the overlay pins the schedule its documented run had (quick.yaml's before it moved to batches of 4)
-    assert cli.config.trainer.max_epochs == model.lr_scheduler.init_args.T_max == 1200
+    assert cli.trainer.max_epochs == model.lr_scheduler.init_args.T_max == 1200
     assert model.optimizer.init_args.lr == 0.005 and model.teacher_forcing_epochs == 600
-    assert cli.config.data.init_args.batch_size == 8
+    assert cli.data.init_args.batch_size == 8
     assert quick.data.init_args.batch_size == 4 and quick.trainer.max_epochs == 900
-    assert cli.config.trainer.logger.init_args.name == "recall"
+    assert cli.trainer.logger.init_args.name == "recall"
 
 
 def test_the_recall_from_vision_overlay_changes_only_its_recipe():
-    quick = parse("quick.yaml")
-    cli = parse("quick.yaml", "recall_vision.yaml")
+    quick = parse("quick_dec16.yaml")
+    cli = parse("quick_dec16.yaml", "recall_vision.yaml")
     model, base = cli.model.init_args, quick.model.init_args
     assert model.pathway_swap == 0.5 and model.aid_pathways == "proprioceptive" and model.slow_state_penalty == 0.01
     assert list(model.proprio.tau) == [2.0, 4.0, 16.0] and list(model.proprio.units) == list(base.proprio.units)
@@ -81,9 +79,13 @@ def test_the_recall_from_vision_overlay_changes_only_its_recipe():
 
 
 def test_the_long_recall_overlay_is_recall_vision_four_times_longer_with_visual_resets():
-    """configs/recall_long.yaml: C-long of docs/results.md, stacked on quick.yaml + recall_vision.yaml."""
-    base = parse("quick.yaml", "recall_vision.yaml")
-    cli = parse("quick.yaml", "recall_vision.yaml", "recall_long.yaml")
+    """configs/recall_long.yaml: C-long of docs/results.md, stacked on quick.yaml."""
+    base = parse("quick.yaml")
+    cli = parse("quick.yaml", "recall_long.yaml")
+    # the stack C-long was first trained and documented as gives the same config
+    assert without(cli, "config") == without(
+        parse("quick_dec16.yaml", "recall_vision.yaml", "recall_long.yaml"), "config"
+    )
     model, ref = cli.model.init_args, base.model.init_args
     assert cli.trainer.max_epochs == model.lr_scheduler.init_args.T_max == 3600
     assert model.lr_scheduler.init_args.eta_min == ref.lr_scheduler.init_args.eta_min
@@ -120,11 +122,38 @@ def test_a_bad_value_is_refused_with_the_key_named(capsys):
 
 
 def test_the_1200_epoch_overlay_restores_the_earlier_schedule():
-    cli = ParseOnlyCLI(
-        args=["--config", str(ROOT / "configs" / "quick.yaml"), "--config", str(ROOT / "configs" / "quick_1200.yaml")]
-    )
-    model = cli.config.model.init_args
-    assert cli.config.trainer.max_epochs == model.lr_scheduler.init_args.T_max == 1200
+    cli = parse("quick_dec16.yaml", "quick_1200.yaml")
+    model = cli.model.init_args
+    assert cli.trainer.max_epochs == model.lr_scheduler.init_args.T_max == 1200
     assert model.optimizer.init_args.lr == 0.005 and model.teacher_forcing_epochs == 600
-    assert cli.config.data.init_args.batch_size == 8
-    assert model.motor_weight == 50.0 and model.intention_dropout == 0.2  # the rest is quick.yaml's
+    assert cli.data.init_args.batch_size == 8
+    assert model.motor_weight == 50.0 and model.intention_dropout == 0.2  # the rest is quick_dec16.yaml's
+
+
+def without(cfg, *keys: str):
+    """A copy of a parsed config with the given dotted keys removed, to compare the rest."""
+    cfg = cfg.clone()
+    for key in keys:
+        del cfg[key]
+    return cfg
+
+
+def test_quick_yaml_is_quick_dec16_with_the_recall_from_vision_recipe():
+    """Today's quick.yaml = quick_dec16.yaml + recall_vision.yaml, with ERS on proprioception moving V_S too."""
+    quick, old = parse("quick.yaml"), parse("quick_dec16.yaml")
+    stacked = parse("quick_dec16.yaml", "recall_vision.yaml")
+    model = quick.model.init_args
+    assert list(model.proprio.tau) == [2.0, 4.0, 16.0] and list(old.model.init_args.proprio.tau) == [2.0, 4.0, 8.0]
+    assert model.pathway_swap == 0.5 and model.aid_pathways == "proprioceptive" and model.slow_state_penalty == 0.01
+    assert (model.ers.window, model.ers.iterations, model.ers.lr) == (20, 10, 0.1)
+    assert {k: list(v) for k, v in model.ers.layers.items()} == {
+        "vision": ["VF", "VM", "VS"],
+        "motor": ["VS", "PF", "PM", "PS"],
+    }
+    assert {k: list(v) for k, v in model.ers.start_layers.items()} == {"motor": ["PF", "PM", "PS"]}
+    # the training is recall_vision.yaml's exactly; only trainer.test's ERS, the time cap and the run's name differ
+    differ = ("config", "model.init_args.ers", "trainer.max_time", "trainer.logger.init_args.name")
+    assert without(quick, *differ) == without(stacked, *differ)
+    assert quick.trainer.max_time == old.trainer.max_time == "00:00:20:00"
+    assert quick.trainer.logger.init_args.name == old.trainer.logger.init_args.name == "quick"
+    assert old.model.init_args.pathway_swap == 0.0 and old.model.init_args.ers.window == 10
