@@ -5,8 +5,9 @@
 # that version is configs/quick_dec16.yaml.
 seed_everything: 0
 trainer:
-  max_epochs: 900                # about 18 minutes on the 2-core machine's Intel Xeon (docs/results.md)
-  max_time: "00:00:20:00"        # stop after 20 minutes whatever the epoch (days:hours:minutes:seconds)
+  max_epochs: 900                # the schedule's length; the cap below ends it near epoch 730 on the 2-core machine
+  max_time: "00:00:20:00"        # stop after 20 minutes whatever the epoch (days:hours:minutes:seconds); the best
+                                 # checkpoint, epoch 711, is the uncapped run's too (docs/results.md)
   accelerator: auto
   devices: 1
   inference_mode: false          # ERS in trainer.test needs gradients
@@ -81,7 +82,7 @@ model:
     test_steps: null                             # every step of the 4 ERS test sequences
     recognition_layers:          # each modality's conditions are recognised on their pathway (docs/results.md)
       vision: [VS, PS]           # the slow layers
-      motor: [PF, PM, PS]        # P_S alone settles into one state for every primitive in this run
+      motor: [PF, PM, PS]        # the pathway these conditions observe (docs/results.md)
 data:
   class_path: datamodules.PrimitivesDataModule
   init_args:
