@@ -35,6 +35,14 @@ def parse(*names: str):
     return ParseOnlyCLI(args=[a for name in names for a in ("--config", str(ROOT / "configs" / name))]).config
 
 
+def without(cfg, *keys: str):
+    """A copy of a parsed config with the given dotted keys removed, to compare the rest."""
+    cfg = cfg.clone()
+    for key in keys:
+        del cfg[key]
+    return cfg
+
+
 def is_overlay(path) -> bool:
     """Overlays go after a full config (configs/ddp.yaml, configs/recall.yaml); they say so on line 1."""
     return path.read_text().startswith("# Overlay")
@@ -128,14 +136,6 @@ def test_the_1200_epoch_overlay_restores_the_earlier_schedule():
     assert model.optimizer.init_args.lr == 0.005 and model.teacher_forcing_epochs == 600
     assert cli.data.init_args.batch_size == 8
     assert model.motor_weight == 50.0 and model.intention_dropout == 0.2  # the rest is quick_dec16.yaml's
-
-
-def without(cfg, *keys: str):
-    """A copy of a parsed config with the given dotted keys removed, to compare the rest."""
-    cfg = cfg.clone()
-    for key in keys:
-        del cfg[key]
-    return cfg
 
 
 def test_quick_yaml_is_quick_dec16_with_the_recall_from_vision_recipe():
