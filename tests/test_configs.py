@@ -22,14 +22,6 @@ def test_configs_exist():
     assert {"tiny.yaml", "quick.yaml", "quick_dec16.yaml", "paper.yaml", "ddp.yaml"} <= names
 
 
-def test_ddp_overlay_sets_the_distributed_keys():
-    cli = ParseOnlyCLI(
-        args=["--config", str(ROOT / "configs" / "paper.yaml"), "--config", str(ROOT / "configs" / "ddp.yaml")]
-    )
-    assert cli.config.trainer.strategy == "ddp" and cli.config.trainer.num_nodes == 1
-    assert cli.config.trainer.max_epochs == 40000  # the base config is kept
-
-
 def parse(*names: str):
     """The config of ``configs/<name>`` files stacked in order (later ones overlay earlier ones)."""
     return ParseOnlyCLI(args=[a for name in names for a in ("--config", str(ROOT / "configs" / name))]).config
@@ -46,6 +38,12 @@ def without(cfg, *keys: str):
 def is_overlay(path) -> bool:
     """Overlays go after a full config (configs/ddp.yaml, configs/recall.yaml); they say so on line 1."""
     return path.read_text().startswith("# Overlay")
+
+
+def test_ddp_overlay_sets_the_distributed_keys():
+    cli = parse("paper.yaml", "ddp.yaml")
+    assert cli.trainer.strategy == "ddp" and cli.trainer.num_nodes == 1
+    assert cli.trainer.max_epochs == 40000  # the base config is kept
 
 
 def test_the_recall_overlay_keeps_quick_yaml_and_adds_its_aids():
