@@ -134,6 +134,24 @@ class ERSConfig:
             leaves the neutral V_S of the first window to the lateral
             kernels (which training with ``intention_dropout`` taught to start the visual pathway
             from P_S) and lets the joints' error move V_S only once the window slides.
+        subspace: Layers whose U_s moves only within a learned subspace, with the number of its
+            principal components K: either one mapping layer -> K for every condition
+            (``{VS: 32}``) or a mapping modality -> (layer -> K) (``{motor: {VS: 32}}``; a modality
+            left out moves every layer freely). For such a layer Adam updates coordinates z ∈ R^K
+            instead of the layer's units, and the window starts from
+
+                U_s = U_s^warm + Σ_{j<K} z_j · scale · σ_j e_j,
+
+            where e_j are the principal directions of the layer's internal states u along the
+            training primitives' closed-loop trajectories from their learned initial states, σ_j
+            their standard deviations (a :class:`StateSubspace`, passed to
+            :class:`ErrorRegression`), and U_s^warm the warm-started state. Each layer must be
+            among the ones the condition optimises. Without it (the paper) Adam moves every unit
+            by about ``lr`` per update, also along the many directions of V_S that barely change
+            the proprioception but do change the frames it draws; in the subspace ERS on
+            proprioception can only move V_S among the states the primitives use.
+        subspace_scale: ``scale`` above: the step of one coordinate in standard deviations
+            (Adam's steps are about ``lr`` in z), > 0.
     """
 
     window: int = 30
@@ -149,6 +167,8 @@ class ERSConfig:
     layers: tuple[str, ...] | dict[str, tuple[str, ...]] = LAYERS
     unoptimised_start: Literal["carry", "neutral"] | dict[str, Literal["carry", "neutral"]] = "carry"
     start_layers: tuple[str, ...] | dict[str, tuple[str, ...]] | None = None
+    subspace: dict[str, int] | dict[str, dict[str, int]] | None = None
+    subspace_scale: float = 1.0
 
     def __post_init__(self) -> None:
         self.window = _integer_at_least("ers.window (W)", self.window, 1)
@@ -179,6 +199,17 @@ class ERSConfig:
                         f"ers.start_layers ({m}) must be a subset of ers.layers ({m}: {list(self.layers_for(m))}): "
                         f"{extra} would be optimised at the sequence start only"
                     )
+        if not (_is_number(self.subspace_scale) and math.isfinite(self.subspace_scale) and self.subspace_scale > 0):
+            raise ValueError(f"ers.subspace_scale must be a finite number > 0, got {self.subspace_scale!r}")
+        if self.subspace is not None:
+            self.subspace = self._subspace_mapping(self.subspace)
+            for m in MODALITIES:
+                outside = [k for k in self.subspace_for(m) if k not in self.layers_for(m)]
+                if outside:
+                    raise ValueError(
+                        f"ers.subspace ({m}) names {outside}, which ers.layers ({m}: {list(self.layers_for(m))}) "
+                        "does not optimise"
+                    )
         if self.unobserved_first_input not in ("prediction", "observation"):
             raise ValueError(
                 f"ers.unobserved_first_input must be 'prediction' or 'observation', got {self.unobserved_first_input!r}"
@@ -208,6 +239,41 @@ class ERSConfig:
         if not layers or any(k not in LAYERS for k in layers):
             raise ValueError(f"{key} must be a non-empty subset of {LAYERS}, got {layers!r}")
         return layers
+
+    @staticmethod
+    def _components(key: str, value: object) -> dict[str, int]:
+        if not isinstance(value, dict) or not value:
+            raise ValueError(
+                f"{key} must map layers to numbers of principal components, e.g. {{VS: 32}}, got {value!r}"
+            )
+        bad = [k for k in value if k not in LAYERS]
+        if bad:
+            raise ValueError(f"{key}: unknown layers {bad}; expected some of {LAYERS}")
+        return {k: _integer_at_least(f"{key}.{k}", n, 1) for k, n in value.items()}
+
+    @classmethod
+    def _subspace_mapping(cls, value: object) -> dict[str, int] | dict[str, dict[str, int]]:
+        """``{layer: K}`` or ``{modality: {layer: K}}``, checked."""
+        if isinstance(value, dict) and value and all(k in MODALITIES for k in value):
+            return {m: cls._components(f"ers.subspace.{m}", x) for m, x in value.items()}
+        return cls._components("ers.subspace", value)
+
+    def subspace_for(self, modality: str) -> dict[str, int]:
+        """layer -> K: the layers that ``modality``'s condition moves within their subspace (see ``subspace``)."""
+        if self.subspace is None:
+            return {}
+        if all(k in MODALITIES for k in self.subspace):
+            return dict(self.subspace.get(modality, {}))
+        return dict(self.subspace)
+
+    @property
+    def subspace_components(self) -> dict[str, int]:
+        """layer -> the most components any condition uses (what a :class:`StateSubspace` must hold)."""
+        out: dict[str, int] = {}
+        for m in MODALITIES:
+            for k, n in self.subspace_for(m).items():
+                out[k] = max(out.get(k, 0), n)
+        return {k: out[k] for k in LAYERS if k in out}
 
     def layers_for(self, modality: str) -> tuple[str, ...]:
         """The layers optimised when ``modality``'s error is minimised."""
@@ -301,6 +367,85 @@ class ERSResult:
         return ERSResult(**out)
 
 
+@dataclass
+class StateSubspace:
+    """Principal directions of layers' internal states u, for ``ERSConfig.subspace``.
+
+    Attributes:
+        directions: layer -> (D, K) with D the layer's units (C·H·W for a map): column j is
+            σ_j e_j, the j-th principal direction e_j (unit norm) of the centred states times
+            their standard deviation σ_j along it, in decreasing σ_j (zero columns where the
+            states span fewer than K directions).
+    """
+
+    directions: dict[str, Tensor]
+
+    @classmethod
+    def from_states(cls, internal: dict[str, Tensor], components: dict[str, int]) -> StateSubspace:
+        """PCA of recorded internal states.
+
+        Args:
+            internal: layer -> u over time, (N, T, *layer_shape) (e.g. ``Rollout.internal``).
+            components: layer -> K, the number of directions to keep.
+        """
+        out = {}
+        for k, n in components.items():
+            if k not in internal:
+                raise ValueError(f"no internal states of layer {k} to take its subspace from; got {sorted(internal)}")
+            x = internal[k].detach().flatten(2).flatten(0, 1)  # (N T, D)
+            if n > x.shape[1]:
+                raise ValueError(f"ers.subspace: layer {k} has {x.shape[1]} units, fewer than the {n} components asked")
+            x = x - x.mean(0)
+            _, sv, vh = torch.linalg.svd(x, full_matrices=False)  # vh: (r, D), r = min(N T, D)
+            std = sv / math.sqrt(x.shape[0])
+            d = x.new_zeros(x.shape[1], n)
+            r = min(n, vh.shape[0])
+            d[:, :r] = vh[:r].t() * std[:r]
+            out[k] = d
+        return cls(out)
+
+    @classmethod
+    def from_network(
+        cls, network: PVMDNN, vision: Tensor, motor: Tensor, components: dict[str, int], index: Tensor | None = None
+    ) -> StateSubspace:
+        """PCA of the closed-loop trajectories of the training primitives (Experiment 1's generation).
+
+        Every sequence is generated from its learned initial state with its first frame as input
+        and the network's own predictions afterwards, for as many steps as it has frames.
+
+        Args:
+            network: The trained network.
+            vision: Training frames, (N, T, H, W) (only frame 0 and T are read).
+            motor: Training softmax codes, (N, T, D, S) (only frame 0 is read).
+            components: layer -> K (e.g. ``ERSConfig.subspace_components``).
+            index: The learned initial state of each sequence, (N,); default 0..N-1.
+        """
+        _check_inputs(network, vision, motor)
+        if index is None:
+            index = torch.arange(vision.shape[0], device=vision.device)
+        with torch.no_grad():
+            u0 = network.learned_initial_internal(index)
+            r = network.rollout(u0, vision.shape[1], "closed", vision[:, :1], motor[:, :1], record=tuple(components))
+        return cls.from_states(r.internal, components)
+
+
+@dataclass
+class SubspaceCoordinates:
+    """The coordinates ERS optimises for one layer moved within its subspace (``ERSConfig.subspace``).
+
+    Attributes:
+        z: Leaf coordinates, (B, K), zero at every window start.
+        inside: Whether element b moves this layer within the subspace, (B, 1, ...) bool.
+        columns: 0/1 per element and coordinate, (B, K): the first K_b of them are used.
+        directions: scale · σ_j e_j as columns, (D, K).
+    """
+
+    z: Tensor
+    inside: Tensor
+    columns: Tensor
+    directions: Tensor
+
+
 ProgressFn = Callable[[int, int, Tensor], None]
 
 
@@ -341,11 +486,30 @@ class ErrorRegression:
             :meth:`run` (``requires_grad`` is switched off and restored afterwards) and never
             modified.
         config: :class:`ERSConfig`.
+        subspace: The principal directions for ``config.subspace`` (e.g.
+            :meth:`StateSubspace.from_network` on the training sequences); required when the
+            config names a subspace, ignored otherwise.
+
+    Raises:
+        ValueError: If ``config.subspace`` names layers or more components than ``subspace`` holds.
     """
 
-    def __init__(self, network: PVMDNN, config: ERSConfig | None = None) -> None:
+    def __init__(self, network: PVMDNN, config: ERSConfig | None = None, subspace: StateSubspace | None = None) -> None:
         self.network = network
         self.config = config or ERSConfig()
+        self.subspace = subspace
+        need = self.config.subspace_components
+        if need:
+            if subspace is None:
+                raise ValueError(
+                    f"ers.subspace {self.config.subspace} needs the training primitives' state subspace: pass "
+                    "subspace=StateSubspace.from_network(network, train_vision, train_motor, "
+                    "config.subspace_components) to ErrorRegression"
+                )
+            have = {k: d.shape[1] for k, d in subspace.directions.items()}
+            short = {k: n for k, n in need.items() if have.get(k, 0) < n}
+            if short:
+                raise ValueError(f"ers.subspace asks for {short} components; the StateSubspace holds {have}")
 
     # ------------------------------------------------------------------ helpers
     def modality_weights(self, modality: str | Sequence[str] | Tensor | None, batch_size: int, like: Tensor) -> Tensor:
@@ -417,6 +581,35 @@ class ErrorRegression:
             if not bool(keep.all()):
                 out[k] = keep
         return out
+
+    def subspace_coordinates(self, w: Tensor, params: dict[str, Tensor]) -> dict[str, SubspaceCoordinates]:
+        """layer -> the coordinates z of the layers some element moves within its subspace (``ERSConfig.subspace``)."""
+        cfg = self.config
+        names = self.condition_names(w)
+        out = {}
+        for k, n_max in cfg.subspace_components.items():
+            counts = [cfg.subspace_for(m).get(k, 0) for m in names]
+            if not any(counts):
+                continue
+            x = params[k]
+            columns = x.new_tensor([[float(j < c) for j in range(n_max)] for c in counts])  # (B, K)
+            inside = x.new_tensor([c > 0 for c in counts], dtype=torch.bool).view(-1, *([1] * (x.dim() - 1)))
+            directions = self.subspace.directions[k][:, :n_max].to(x) * cfg.subspace_scale  # (D, K)
+            z = x.new_zeros(x.shape[0], n_max).requires_grad_(True)
+            out[k] = SubspaceCoordinates(z, inside, columns, directions)
+        return out
+
+    @staticmethod
+    def _start_states(
+        params: dict[str, Tensor], base: dict[str, Tensor], coords: dict[str, SubspaceCoordinates]
+    ) -> dict[str, Tensor]:
+        """U_s: the leaf states, and U_s^warm + z Dᵀ for the elements that move a layer within its subspace."""
+        if not coords:
+            return params
+        u = dict(params)
+        for k, c in coords.items():
+            u[k] = torch.where(c.inside, base[k] + (c.z @ c.directions.t()).view_as(base[k]), params[k])
+        return u
 
     def _window_state(self, u: dict[str, Tensor], start: int) -> State:
         """The window's initial State from U_s (see the module docstring for the activations)."""
@@ -500,6 +693,7 @@ class ErrorRegression:
         w: Tensor,
         step: int = -1,
         grad_masks: dict[str, Tensor] | None = None,
+        coords: dict[str, SubspaceCoordinates] | None = None,
     ) -> Tensor:
         """``config.iterations`` Adam updates of the window's initial states U_s (in place).
 
@@ -515,6 +709,8 @@ class ErrorRegression:
             step: The ERS time step t, for error messages.
             grad_masks: layer -> 0/1 per element, (B, 1, ...): elements whose condition does not
                 optimise that layer get a zero gradient (and so, from zero moments, no Adam step).
+            coords: layer -> :class:`SubspaceCoordinates` (owned by ``optimizer`` too) for the layers
+                moved within their subspace; their result is folded into ``params`` and z reset to 0.
 
         Returns:
             The window error E before the first update, (B,).
@@ -522,16 +718,23 @@ class ErrorRegression:
         net, cfg = self.network, self.config
         n = target_v.shape[1]
         before = target_v.new_zeros(target_v.shape[0])
+        coords = coords or {}
+        base = {k: params[k].detach().clone() for k in coords}  # U_s^warm
         for i in range(cfg.iterations):
             optimizer.zero_grad(set_to_none=True)
-            r = net.rollout(self._window_state(params, start), n, "closed", vision_in, motor_in)
+            u = self._start_states(params, base, coords)
+            r = net.rollout(self._window_state(u, start), n, "closed", vision_in, motor_in)
             e = self._window_error(r, n, target_v, target_m, w)
             if i == 0:
                 before = e.detach()
             e.sum().backward()  # summed over the batch: per-element gradients
             if grad_masks:
                 for k, m in grad_masks.items():
-                    params[k].grad.mul_(m)
+                    if params[k].grad is not None:
+                        params[k].grad.mul_(m)
+            for k, c in coords.items():
+                keep = c.columns if not grad_masks or k not in grad_masks else c.columns * grad_masks[k].view(-1, 1)
+                c.z.grad.mul_(keep)
             try:
                 optimizer.step()
             except RuntimeError as exc:  # e.g. lr / (1 - β1^k) overflowing float32
@@ -540,6 +743,12 @@ class ErrorRegression:
                     f"ERS diverged at time step t={step} (window start s={start}), iteration {i}: "
                     f"the Adam update failed ({exc}); lower ers.lr (now {cfg.lr})",
                 ) from exc
+        if coords:
+            with torch.no_grad():
+                u = self._start_states(params, base, coords)
+                for k, c in coords.items():
+                    params[k].copy_(u[k])
+                    c.z.zero_()
         return before
 
     def _run(
@@ -553,6 +762,7 @@ class ErrorRegression:
         params = {
             k: x.detach().clone().requires_grad_(k in optimised) for k, x in net.neutral_initial_internal(batch).items()
         }
+        coords = self.subspace_coordinates(w, params)  # layers moved within their subspace (ERSConfig.subspace)
         grad_masks = self.layer_masks(w, params)  # windows that slide (s > 0)
         start_masks = self.layer_masks(w, params, at_start=True)  # windows at the sequence start (s = 0)
         # Layers restarted from neutral at every window start (ERSConfig.unoptimised_start): (B, 1, ...) 0/1 to keep.
@@ -582,7 +792,8 @@ class ErrorRegression:
                         first_m = torch.where(observed[:, 1], first_m, prev.motor[:, 0])
                 start = s
             if optimizer is None or not cfg.keep_moments:
-                optimizer = torch.optim.Adam([params[k] for k in optimised], lr=cfg.lr, betas=cfg.betas)
+                leaves = [params[k] for k in optimised] + [c.z for c in coords.values()]
+                optimizer = torch.optim.Adam(leaves, lr=cfg.lr, betas=cfg.betas)
             v_in, m_in = first_v.unsqueeze(1), first_m.unsqueeze(1)  # (B, 1, H, W), (B, 1, D, S)
             target_v, target_m = vision[:, s + 1 : t + 1], motor[:, s + 1 : t + 1]  # frames s+1..t
             clean_v = torch.where(observed[:, 0, None], target_v, 0.0)  # (B, n, H, W)
@@ -590,7 +801,7 @@ class ErrorRegression:
             if n > 0:
                 masks = start_masks if s == 0 else grad_masks
                 err0[:, t] = self.optimise_window(
-                    params, optimizer, s, v_in, m_in, clean_v, clean_m, w, t, grad_masks=masks
+                    params, optimizer, s, v_in, m_in, clean_v, clean_m, w, t, grad_masks=masks, coords=coords
                 )
             with torch.no_grad():
                 # The optimised window, continued one step: output n predicts frame t+1.

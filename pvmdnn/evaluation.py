@@ -14,7 +14,7 @@ import torch
 from torch import Tensor
 
 from pvmdnn.codec import SoftmaxCodec
-from pvmdnn.ers import ErrorRegression, ERSConfig, ERSResult, entrain
+from pvmdnn.ers import ErrorRegression, ERSConfig, ERSResult, StateSubspace, entrain
 from pvmdnn.network import LAYERS, PROPRIO_LAYERS, PVMDNN, SLOW_LAYERS, VISUAL_LAYERS, Rollout, swap_partners
 from pvmdnn.recognition import (
     Reference,
@@ -89,6 +89,20 @@ def recognition_targets(
             built[key] = recognition_target(network, train_batch, gestures, key)
         out[condition] = built[key]
     return out
+
+
+def ers_subspace(network: PVMDNN, train_batch: dict[str, Tensor], config: ERSConfig) -> StateSubspace | None:
+    """The state subspace ``config.subspace`` asks for, from a batch holding every training sequence.
+
+    PCA of the closed-loop generation of each training sequence from its learned initial state
+    (index ``idxd``), as for the recognition reference; ``None`` when the config names no subspace.
+    """
+    components = config.subspace_components
+    if not components:
+        return None
+    return StateSubspace.from_network(
+        network, train_batch["vision"], train_batch["motor"], components, index=train_batch["idxd"]
+    )
 
 
 def outside_inference_mode(batch: dict[str, Tensor], device: torch.device | str | None = None) -> dict[str, Tensor]:
@@ -469,6 +483,7 @@ def segment_start_scores(
     config: ERSConfig,
     conditions: Sequence[str] = tuple(CONDITIONS),
     progress=None,
+    subspace: StateSubspace | None = None,
 ) -> list[dict[str, dict[str, float]]]:
     """Each later primitive of the test sequences scored as if the sequence started there, from neutral states.
 
@@ -481,7 +496,7 @@ def segment_start_scores(
     of primitive) from what it loses on the primitive itself.
 
     Args:
-        network, codec, config, conditions, progress: As in :func:`experiment2_scores`.
+        network, codec, config, conditions, progress, subspace: As in :func:`experiment2_scores`.
         batch: ``vision``, ``motor``, ``joints`` and ``labels`` (B, L, ...) of the test sequences.
 
     Returns:
@@ -501,7 +516,7 @@ def segment_start_scores(
             for key, x in batch.items()
             if x.dim() >= 2 and x.shape[1] == length
         }  # (B, n + 1, ...)
-        scores, _ = experiment2_scores(network, codec, cut, config, None, conditions, n, progress)
+        scores, _ = experiment2_scores(network, codec, cut, config, None, conditions, n, progress, subspace=subspace)
         out.append({c: {m: v[m] for m in ("vision_mse", "joint_rmse_deg")} for c, v in scores.items()})
     return out
 
@@ -529,6 +544,7 @@ def experiment2_scores(
     steps: int | None = None,
     progress=None,
     record: Sequence[str] = (),
+    subspace: StateSubspace | None = None,
 ) -> tuple[dict[str, dict[str, float]], dict[str, ERSResult]]:
     """Experiment 2 on test sequences: ERS (both conditions in one batch) and entrainment.
 
@@ -543,6 +559,8 @@ def experiment2_scores(
         steps: ERS time steps per sequence (default: all but the last frame).
         progress: Passed to :meth:`ErrorRegression.run`.
         record: Layers to record besides the recognition layers (e.g. ``("PF",)`` for Fig. 4).
+        subspace: The training primitives' state subspace, needed when ``config.subspace`` is set
+            (:func:`ers_subspace`).
 
     Returns:
         (condition -> metric -> value, condition -> :class:`ERSResult`).
@@ -563,7 +581,7 @@ def experiment2_scores(
         b = vision.shape[0]
         modality = [CONDITIONS[c][1] for c in ers_conditions for _ in range(b)]
         k = len(ers_conditions)
-        res = ErrorRegression(network, config).run(
+        res = ErrorRegression(network, config, subspace).run(
             vision.repeat(k, 1, 1, 1),
             motor.repeat(k, 1, 1, 1),
             steps=steps,

@@ -14,10 +14,11 @@ from torch import Tensor
 
 from pvmdnn.codec import SoftmaxCodec
 from pvmdnn.config import ProprioceptivePathwayConfig, VisualPathwayConfig
-from pvmdnn.ers import ERSConfig
+from pvmdnn.ers import ERSConfig, StateSubspace
 from pvmdnn.evaluation import (
     CONDITIONS,
     RecognitionTarget,
+    ers_subspace,
     experiment2_scores,
     outside_inference_mode,
     recognition_targets,
@@ -277,6 +278,7 @@ class PVMDNNModule(L.LightningModule):
                 )
         self.recognition_layers = layers
         self._recognition: dict[str, RecognitionTarget] | None = None
+        self._subspace: StateSubspace | None = None  # for ers.subspace, from the training sequences at test start
 
     # ------------------------------------------------------------------ closed-loop pass
     @staticmethod
@@ -536,8 +538,14 @@ class PVMDNNModule(L.LightningModule):
     def on_test_start(self) -> None:
         self._recognition = None
         self._replay_train = None
+        self._subspace = None
         dm = getattr(self.trainer, "datamodule", None)
         if dm is None or not hasattr(dm, "training_batch"):
+            if self.ers_config.subspace_components:
+                raise RuntimeError(
+                    "ers.subspace needs the training sequences (a datamodule with training_batch()) to take the "
+                    "state subspace from"
+                )
             return  # no training sequences to recognise: recognition scores are NaN
         train = outside_inference_mode(dm.training_batch(), self.device)
         self._replay_train = {k: train[k] for k in ("vision", "joints")}
@@ -545,6 +553,7 @@ class PVMDNNModule(L.LightningModule):
             self._recognition = recognition_targets(
                 self.network, train, dm.sequence_info["gesture"], self.recognition_layers
             )
+            self._subspace = ers_subspace(self.network, train, self.ers_config)
 
     def test_step(self, batch: dict[str, Tensor], batch_idx: int) -> None:
         """Experiment 2: ERS (visual / proprioceptive PE) and sensory entrainment on test sequences.
@@ -564,6 +573,7 @@ class PVMDNNModule(L.LightningModule):
                 self._recognition,
                 self.test_conditions,
                 self.test_steps,
+                subspace=self._subspace,
             )
         if self._replay_train is not None and bool((batch["labels"] >= 0).all()):
             scores.update(replay_scores(self._replay_train, batch, self.test_steps))

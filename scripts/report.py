@@ -36,6 +36,7 @@ from pvmdnn.cli import PVMDNNCLI  # noqa: E402
 from pvmdnn.evaluation import (  # noqa: E402
     CONDITIONS,
     coupling_scores,
+    ers_subspace,
     experiment2_scores,
     generation_scores,
     recognition_scores,
@@ -361,6 +362,7 @@ def main(argv: list[str] | None = None) -> dict:
     config = dataclasses.replace(model.ers_config, window=opts.window, iterations=opts.iterations, lr=opts.lr)
     target = recognition_targets(net, train, info["gesture"], model.recognition_layers)
     slow = recognition_target(net, train, info["gesture"], SLOW_LAYERS)
+    subspace = ers_subspace(net, train, config)  # None unless the run's ERS names ers.subspace
     start = time.perf_counter()
 
     def progress(t: int, total: int, err: torch.Tensor) -> None:
@@ -368,7 +370,16 @@ def main(argv: list[str] | None = None) -> dict:
             print(f"  ERS step {t + 1}/{total}, {time.perf_counter() - start:.0f} s", flush=True)
 
     scores, res = experiment2_scores(
-        net, codec, test, config, target, list(CONDITIONS), opts.steps, progress, record=("VS", "PS", "PF")
+        net,
+        codec,
+        test,
+        config,
+        target,
+        list(CONDITIONS),
+        opts.steps,
+        progress,
+        record=("VS", "PS", "PF"),
+        subspace=subspace,
     )
     results["experiment2"] = scores
     results["by_segment"] = {c: scores_by_segment(res[c], test, codec) for c in CONDITIONS}
@@ -380,7 +391,7 @@ def main(argv: list[str] | None = None) -> dict:
         }
     if opts.segment_starts:
         print("each later primitive as a fresh test sequence:", flush=True)
-        results["segment_starts"] = segment_start_scores(net, codec, test, config, list(CONDITIONS))
+        results["segment_starts"] = segment_start_scores(net, codec, test, config, list(CONDITIONS), subspace=subspace)
     results["recognition_layers"] = {c: list(target[c].reference.layers) for c in CONDITIONS}
     results["recognition_slow_layers"] = {
         c: recognition_scores(res[c], test["labels"], slow, config.window) for c in CONDITIONS
@@ -391,6 +402,8 @@ def main(argv: list[str] | None = None) -> dict:
         "lr": config.lr,
         "layers": config.layers if isinstance(config.layers, dict) else list(config.layers),
         "unoptimised_start": config.unoptimised_start,
+        "subspace": config.subspace,
+        "subspace_scale": config.subspace_scale,
         "steps": opts.steps,
         "seconds": time.perf_counter() - start,
         "test_sequences": int(test["vision"].shape[0]),

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 
 import pytest
 import torch
 
 from pvmdnn.config import ProprioceptivePathwayConfig, VisualPathwayConfig
-from pvmdnn.ers import ErrorRegression, ERSConfig, ERSDivergenceError, entrain
+from pvmdnn.ers import ErrorRegression, ERSConfig, ERSDivergenceError, StateSubspace, entrain
 from pvmdnn.network import PVMDNN, prediction_errors
 
 torch.set_num_threads(1)
@@ -250,6 +251,13 @@ def test_entrainment_uses_only_the_named_modality(trained, modality, external, c
         ({"start_layers": {"touch": ("VS",)}}, "start_layers"),
         ({"layers": {"motor": ("PF", "PM", "PS")}, "start_layers": {"motor": ("VS", "PS")}}, "start_layers"),
         ({"layers": ("VS", "PS"), "start_layers": ("VF",)}, "start_layers"),
+        ({"subspace": {"VX": 4}}, "ers.subspace"),
+        ({"subspace": {"VS": 0}}, "ers.subspace.VS"),
+        ({"subspace": {"motor": {"VS": 2.5}}}, "ers.subspace.motor.VS"),
+        ({"subspace": {"motor": "VS"}}, "ers.subspace.motor"),
+        ({"subspace": {"motor": {"VS": 4}}, "layers": {"motor": ("PF", "PM", "PS")}}, "ers.subspace"),
+        ({"subspace_scale": 0.0}, "subspace_scale"),
+        ({"subspace_scale": math.nan}, "subspace_scale"),
     ],
 )
 def test_config_validation(kwargs, key):
@@ -423,3 +431,91 @@ def test_start_layers_hold_layers_back_until_the_window_slides(trained):
     torch.testing.assert_close(both.vision[1:], held.vision, rtol=0, atol=1e-10)
     alone = ErrorRegression(net, small_config(layers=("VF", "VM", "VS"))).run(v, m, steps=steps, modality="vision")
     torch.testing.assert_close(both.vision[:1], alone.vision, rtol=0, atol=1e-10)
+
+
+def test_state_subspace_holds_the_principal_directions_scaled_by_their_standard_deviations():
+    """Σ_j d_j d_jᵀ over all directions is the states' covariance; the columns are orthogonal, by decreasing σ."""
+    torch.manual_seed(1)
+    mix = torch.randn(3, 6, dtype=torch.float64) * torch.tensor([[3.0], [1.0], [0.3]], dtype=torch.float64)
+    x = (torch.randn(4, 50, 3, dtype=torch.float64) @ mix).view(4, 50, 1, 2, 3)  # (N, T, C, H, W): rank 3 in 6-D
+    sub = StateSubspace.from_states({"VS": x}, {"VS": 5})
+    d = sub.directions["VS"]
+    assert d.shape == (6, 5)
+    flat = x.flatten(2).flatten(0, 1)
+    torch.testing.assert_close(d @ d.t(), torch.cov(flat.t(), correction=0), rtol=0, atol=1e-10)
+    gram = d.t() @ d
+    torch.testing.assert_close(
+        gram - torch.diag(torch.diag(gram)), torch.zeros(5, 5, dtype=torch.float64), atol=1e-10, rtol=0
+    )
+    norms = d.norm(dim=0)
+    assert (norms[:3] > 0).all() and (norms[:-1] >= norms[1:]).all()
+    assert (norms[3:] < 1e-10).all()  # only three directions carry variance
+    few = StateSubspace.from_states({"VS": x[:1, :2]}, {"VS": 5}).directions["VS"]  # two states: one direction
+    assert few.shape == (6, 5) and torch.equal(few[:, 2:], torch.zeros(6, 3, dtype=torch.float64))
+    with pytest.raises(ValueError, match="6 units"):
+        StateSubspace.from_states({"VS": x}, {"VS": 7})
+    with pytest.raises(ValueError, match="PS"):
+        StateSubspace.from_states({"VS": x}, {"PS": 2})
+
+
+def test_ers_moves_a_subspace_layer_only_along_its_directions(trained):
+    net, vision, motor = trained
+    net = copy.deepcopy(net).double()
+    v, m = vision.double(), motor.double()
+    sub = StateSubspace.from_network(net, v, m, {"VS": 3})
+    h, w = net.visual.map_sizes["VS"]
+    assert sub.directions["VS"].shape == (4 * h * w, 3)  # V_S: 4 maps
+    config = small_config(window=6, iterations=20, lr=0.05, modality="motor", subspace={"VS": 3}, subspace_scale=0.5)
+    steps = 5  # t < W: every window starts at s = 0 from U_0 = 0, so U_0 is what ERS moved it by
+    res = ErrorRegression(net, config, sub).run(v[:1], m[:1], steps=steps)
+    moved = res.final_window_initial["VS"].flatten(1)  # (1, D)
+    d = sub.directions["VS"]
+    coords = torch.linalg.lstsq(d, moved.t()).solution
+    torch.testing.assert_close(d @ coords, moved.t(), rtol=0, atol=1e-10)  # inside the span of the directions
+    assert moved.abs().sum() > 0
+    assert (res.window_error[:, 1:] <= res.window_error_initial[:, 1:] + 1e-6).all()
+    free = ErrorRegression(net, small_config(window=6, iterations=20, lr=0.05, modality="motor")).run(
+        v[:1], m[:1], steps=steps
+    )
+    residual = free.final_window_initial["VS"].flatten(1).t()
+    residual = residual - d @ torch.linalg.lstsq(d, residual).solution
+    assert residual.norm() > 1e-3  # per-unit Adam leaves the subspace
+    # Every other layer is optimised per unit as before; the scale changes the steps of the coordinates.
+    assert res.final_window_initial["PS"].abs().sum() > 0
+    wider = ErrorRegression(net, dataclasses.replace(config, subspace_scale=1.0), sub).run(v[:1], m[:1], steps=steps)
+    assert not torch.allclose(wider.final_window_initial["VS"], res.final_window_initial["VS"])
+
+
+def test_a_per_modality_subspace_leaves_the_other_condition_of_the_batch_as_it_was(trained):
+    net, vision, motor = trained
+    net = copy.deepcopy(net).double()
+    v, m = vision[:1].double().expand(2, -1, -1, -1), motor[:1].double().expand(2, -1, -1, -1)
+    sub = StateSubspace.from_network(net, vision.double(), motor.double(), {"VS": 4, "PS": 2})
+    config = small_config(subspace={"motor": {"VS": 4, "PS": 2}})
+    assert config.subspace_components == {"VS": 4, "PS": 2}
+    assert config.subspace_for("vision") == {}
+    steps = 8  # W = 3: the window slides five times, warm-starting the subspace layers too
+    both = ErrorRegression(net, config, sub).run(v, m, steps=steps, modality=["vision", "motor"])
+    vision_alone = ErrorRegression(net, small_config()).run(v[:1], m[:1], steps=steps, modality="vision")
+    motor_alone = ErrorRegression(net, small_config(subspace={"VS": 4, "PS": 2}), sub).run(
+        v[1:], m[1:], steps=steps, modality="motor"
+    )
+    for i, alone in enumerate((vision_alone, motor_alone)):
+        torch.testing.assert_close(both.vision[i : i + 1], alone.vision, rtol=0, atol=1e-10)
+        torch.testing.assert_close(both.motor[i : i + 1], alone.motor, rtol=0, atol=1e-10)
+        for k, x in alone.final_window_initial.items():
+            torch.testing.assert_close(both.final_window_initial[k][i : i + 1], x, rtol=0, atol=1e-10)
+    plain = ErrorRegression(net, small_config()).run(v[1:], m[1:], steps=steps, modality="motor")
+    assert not torch.allclose(both.vision[1:], plain.vision)  # the subspace did change the motor condition
+
+
+def test_a_subspace_config_needs_a_subspace_with_enough_components(trained):
+    net, vision, motor = trained
+    with pytest.raises(ValueError, match="StateSubspace.from_network"):
+        ErrorRegression(net, small_config(subspace={"VS": 2}))
+    small = StateSubspace.from_network(net, vision, motor, {"VS": 2})
+    with pytest.raises(ValueError, match="'VS': 3"):
+        ErrorRegression(net, small_config(subspace={"VS": 3}), small)
+    with pytest.raises(ValueError, match="'PS': 1"):
+        ErrorRegression(net, small_config(subspace={"PS": 1}), small)
+    ErrorRegression(net, small_config(subspace={"VS": 1}), small)  # fewer components than it holds: fine

@@ -324,9 +324,8 @@ def test_lr_scales_are_checked(scales):
         make_module(lr_scales=scales)
 
 
-@pytest.mark.parametrize("labelled", [True, False])
-def test_trainer_test_logs_the_replay_yardsticks_only_where_every_step_is_labelled(tmp_path, labelled):
-    import lightning as L
+def tiny_test_datamodule(tmp_path, labelled: bool = True):
+    """Three smooth training sequences and one test sequence: the home frame, then primitives 2 and 0."""
     import numpy as np
 
     from datamodules import SequenceDataModule
@@ -343,13 +342,24 @@ def test_trainer_test_logs_the_replay_yardsticks_only_where_every_step_is_labell
     if labelled:
         test["labels"] = np.array([[order[0]] + [p for p in order for _ in range(5)]])
     path = save_sequences(tmp_path / "test.npz", **test)
-    dm = SequenceDataModule(train_path=str(train), test_path=str(path))
-    module = make_module(ers={"window": 2, "iterations": 1}, test_steps=4)
+    return SequenceDataModule(train_path=str(train), test_path=str(path))
+
+
+def tiny_test_metrics(dm, test_steps: int = 4, **ers) -> dict[str, float]:
+    """``trainer.test`` of an untrained tiny module with the given ERS settings."""
+    import lightning as L
+
+    module = make_module(ers={"window": 2, "iterations": 1, **ers}, test_steps=test_steps)
     trainer = L.Trainer(
         inference_mode=False, logger=False, enable_checkpointing=False, enable_progress_bar=False, accelerator="cpu"
     )
     trainer.test(module, datamodule=dm, verbose=False)
-    metrics = trainer.callback_metrics
+    return {k: float(v) for k, v in trainer.callback_metrics.items()}
+
+
+@pytest.mark.parametrize("labelled", [True, False])
+def test_trainer_test_logs_the_replay_yardsticks_only_where_every_step_is_labelled(tmp_path, labelled):
+    metrics = tiny_test_metrics(tiny_test_datamodule(tmp_path, labelled))
     assert "test/ers_vision/joint_rmse_deg" in metrics
     replay = {k for k in metrics if k.startswith(("test/replay/", "test/primitive_mean/"))}
     if labelled:  # the test sequence is made of the training sequences at their tempo: replay is exact
@@ -360,6 +370,18 @@ def test_trainer_test_logs_the_replay_yardsticks_only_where_every_step_is_labell
         assert float(metrics["test/primitive_mean/joint_rmse_deg"]) > 0
     else:
         assert replay == set()
+
+
+def test_trainer_test_takes_the_ers_subspace_from_the_training_sequences(tmp_path):
+    """ers.subspace {motor: {VS: 2}}: trainer.test builds the state subspace and changes only ERS on proprioception."""
+    dm = tiny_test_datamodule(tmp_path)
+    settings = {"test_steps": 10, "window": 5, "iterations": 3}  # V_S reaches the joints three steps on
+    plain = tiny_test_metrics(dm, **settings)
+    sub = tiny_test_metrics(dm, **settings, subspace={"motor": {"VS": 2}}, subspace_scale=2.0)
+    for m in ("vision_mse", "joint_rmse_deg"):
+        assert sub[f"test/ers_vision/{m}"] == pytest.approx(plain[f"test/ers_vision/{m}"], rel=1e-5)
+        assert sub[f"test/entrain_motor/{m}"] == plain[f"test/entrain_motor/{m}"]
+    assert sub["test/ers_motor/vision_mse"] != pytest.approx(plain["test/ers_motor/vision_mse"], rel=1e-6)
 
 
 def test_ers_settings_can_be_given_as_a_mapping_and_are_checked():
