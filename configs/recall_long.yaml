@@ -31,3 +31,5 @@ model:
       lr: 0.1
       layers: {vision: [VF, VM, VS], motor: [VS, PF, PM, PS]}   # ERS on the joints moves V_S too...
       start_layers: {motor: [PF, PM, PS]}                       # ...but only once its window leaves t = 0
+      subspace: null                                            # unit by unit, as documented, not in
+      subspace_scale: 1.0                                       # quick.yaml's subspace
