@@ -1,7 +1,8 @@
 """Run one ERS condition on one sequence and draw the paper's Fig. 3 / Fig. 4 analogues.
 
     python scripts/ers.py --config CONFIG --ckpt_path CKPT [--condition ers_vision] \
-        [--sequence 0] [--npz my.npz] [--window 30 --iterations 50 --lr 0.1] [--steps N] [--out DIR]
+        [--sequence 0] [--npz my.npz] [--window 30 --iterations 50 --lr 0.1] [--layers ...] \
+        [--subspace VS:32] [--steps N] [--out DIR]
 
 Writes ``<out>/fig3_<condition>.png`` (observed vs. predicted frames over time, joint
 trajectories, prediction error per step), ``<out>/fig4_<condition>.png`` (PCA of V_S, P_S and
@@ -26,7 +27,13 @@ from datamodules.sequences import load_sequences  # noqa: E402
 from pvmdnn.checkpointing import load_weights  # noqa: E402
 from pvmdnn.cli import PVMDNNCLI  # noqa: E402
 from pvmdnn.ers import ERSConfig  # noqa: E402
-from pvmdnn.evaluation import CONDITIONS, experiment2_scores, generation_scores, recognition_target  # noqa: E402
+from pvmdnn.evaluation import (  # noqa: E402
+    CONDITIONS,
+    ers_subspace,
+    experiment2_scores,
+    generation_scores,
+    recognition_target,
+)
 from pvmdnn.plotting import ers_figure, representation_pca_figure, write_gif  # noqa: E402
 
 
@@ -45,9 +52,28 @@ def parse(argv: list[str] | None) -> tuple[argparse.Namespace, list[str]]:
         default=None,
         help="of those, the layers optimised while the window starts at the sequence start (default: --layers)",
     )
+    p.add_argument(
+        "--subspace",
+        nargs="+",
+        default=None,
+        metavar="LAYER:K",
+        help="layers whose U_{t-W} moves only along the K principal directions of their training states (e.g. VS:32)",
+    )
+    p.add_argument("--subspace_scale", type=float, default=1.0, help="step of a direction in standard deviations")
     p.add_argument("--steps", type=int, default=None, help="ERS time steps (default: the whole sequence)")
     p.add_argument("--out", default="ers_out")
     return p.parse_known_args(argv)
+
+
+def subspace_components(items: list[str]) -> dict[str, int]:
+    """``["VS:32", "PS:4"]`` -> ``{"VS": 32, "PS": 4}``."""
+    out = {}
+    for item in items:
+        layer, _, count = item.partition(":")
+        if not count.isdigit():
+            raise SystemExit(f"--subspace {item}: expected LAYER:K with K a positive integer, e.g. VS:32")
+        out[layer] = int(count)
+    return out
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -76,9 +102,12 @@ def main(argv: list[str] | None = None) -> dict:
         lr=opts.lr,
         **({"layers": tuple(opts.layers)} if opts.layers else {}),
         **({"start_layers": tuple(opts.start_layers)} if opts.start_layers else {}),
+        **({"subspace": subspace_components(opts.subspace)} if opts.subspace else {}),
+        subspace_scale=opts.subspace_scale,
     )
     train = dm.training_batch()
     target = recognition_target(net, train, dm.sequence_info["gesture"], layers=("VS", "PS"))
+    subspace = ers_subspace(net, train, config)
     steps = opts.steps or batch["vision"].shape[1] - 1
     start = time.perf_counter()
 
@@ -89,7 +118,7 @@ def main(argv: list[str] | None = None) -> dict:
 
     print(f"{opts.condition}: {steps} steps, W={config.window}, {config.iterations} iterations, lr {config.lr}")
     scores, results = experiment2_scores(
-        net, codec, batch, config, target, [opts.condition], steps, progress, record=("PF",)
+        net, codec, batch, config, target, [opts.condition], steps, progress, record=("PF",), subspace=subspace
     )
     result = results[opts.condition]
     for name, value in scores[opts.condition].items():

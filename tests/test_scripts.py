@@ -81,6 +81,12 @@ def test_ers_script_passes_layers_and_start_layers(run_dir, tmp_path):
     assert held["vision_mse"] != layers["vision_mse"]  # V_S left alone while the window starts at s = 0
     with pytest.raises(ValueError, match="start_layers"):
         run("--layers", "PF", "PM", "PS", "--start_layers", "VS")
+    sub = run("--subspace", "VS:2", "--subspace_scale", "2")
+    assert sub["vision_mse"] != run()["vision_mse"]  # V_S moved within its training states' subspace
+    with pytest.raises(SystemExit, match="LAYER:K"):
+        run("--subspace", "VS")
+    with pytest.raises(ValueError, match="ers.subspace"):
+        run("--subspace", "VX:2")
 
 
 def test_report_script_writes_results_and_figures(run_dir, tmp_path):
@@ -101,9 +107,12 @@ def test_report_script_writes_results_and_figures(run_dir, tmp_path):
             "--segment_starts",
             "--model.init_args.ers.unoptimised_start",
             "{vision: carry, motor: neutral}",  # an override of the run's config, as on the LightningCLI
+            "--model.init_args.ers.subspace",
+            "{motor: {VS: 2}}",  # taken from the training sequences, for the segment starts too
         ]
     )
     results = json.loads((tmp_path / "results.json").read_text())
+    assert results["ers"]["subspace"] == {"motor": {"VS": 2}}
     assert set(results["experiment2"]) == set(CONDITIONS)
     assert set(results["replay"]) == {"replay", "primitive_mean"}
     assert results["replay"]["replay"]["joint_rmse_deg"] >= 0
