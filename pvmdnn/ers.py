@@ -41,6 +41,10 @@ Design choices (documented deviations / specifics):
   closed loop fed at that step), so nothing of the unobserved modality leaks in after frame 0.
   Frame 0 (the home position, shared by all primitives) is always taken from the observation.
   ``"observation"`` feeds the observed frame s for both modalities.
+* Optional, not in the paper (``ERSConfig.subspace``): a layer's U_s can be moved only along the
+  leading principal directions of its states in the training primitives' closed-loop runs
+  (:class:`StateSubspace`), Adam updating the coordinates along them instead of the units:
+  U_s = U_s^warm + Σ_j z_j scale σ_j e_j.
 * Losses are summed over the batch and Adam is element-wise, so batch elements are
   independent: a batch gives the same result as running its elements one by one (up to
   floating-point summation order), and several conditions can run in one batch via
@@ -137,8 +141,9 @@ class ERSConfig:
         subspace: Layers whose U_s moves only within a learned subspace, with the number of its
             principal components K: either one mapping layer -> K for every condition
             (``{VS: 32}``) or a mapping modality -> (layer -> K) (``{motor: {VS: 32}}``; a modality
-            left out moves every layer freely). For such a layer Adam updates coordinates z ∈ R^K
-            instead of the layer's units, and the window starts from
+            left out moves every layer freely); ``None`` or ``{}``: none (the paper). For such a
+            layer Adam updates coordinates z ∈ R^K instead of the layer's units, and the window
+            starts from
 
                 U_s = U_s^warm + Σ_{j<K} z_j · scale · σ_j e_j,
 
@@ -203,6 +208,8 @@ class ERSConfig:
             raise ValueError(f"ers.subspace_scale must be a finite number > 0, got {self.subspace_scale!r}")
         if self.subspace is not None:
             self.subspace = self._subspace_mapping(self.subspace)
+            if not any(self.subspace_for(m) for m in MODALITIES):
+                self.subspace = None  # {} (or {motor: {}}): none, e.g. to switch it off on the command line
             for m in MODALITIES:
                 outside = [k for k in self.subspace_for(m) if k not in self.layers_for(m)]
                 if outside:
@@ -242,7 +249,7 @@ class ERSConfig:
 
     @staticmethod
     def _components(key: str, value: object) -> dict[str, int]:
-        if not isinstance(value, dict) or not value:
+        if not isinstance(value, dict):
             raise ValueError(
                 f"{key} must map layers to numbers of principal components, e.g. {{VS: 32}}, got {value!r}"
             )

@@ -494,6 +494,7 @@ def test_a_per_modality_subspace_leaves_the_other_condition_of_the_batch_as_it_w
     config = small_config(subspace={"motor": {"VS": 4, "PS": 2}})
     assert config.subspace_components == {"VS": 4, "PS": 2}
     assert config.subspace_for("vision") == {}
+    assert ERSConfig(subspace={}).subspace is None and ERSConfig(subspace={"motor": {}}).subspace is None  # none
     steps = 8  # W = 3: the window slides five times, warm-starting the subspace layers too
     both = ErrorRegression(net, config, sub).run(v, m, steps=steps, modality=["vision", "motor"])
     vision_alone = ErrorRegression(net, small_config()).run(v[:1], m[:1], steps=steps, modality="vision")
