@@ -24,6 +24,8 @@ def test_two_process_ddp_fit_validate_and_test(tmp_path, tiny_data_dir):
         "4",
         "--trainer.check_val_every_n_epoch",
         "2",
+        "--model.init_args.ers.subspace",
+        "{motor: {VS: 2}}",  # each rank builds the state subspace from the training sequences
     )
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     proc = subprocess.run(
