@@ -94,6 +94,11 @@ def _integer_at_least(key: str, value: object, low: int) -> int:
     return int(value)
 
 
+def _check_positive(key: str, value: object) -> None:
+    if not (_is_number(value) and math.isfinite(value) and value > 0):
+        raise ValueError(f"{key} must be a finite number > 0, got {value!r}")
+
+
 @dataclass
 class ERSConfig:
     """Settings of the error regression scheme (paper, IV.B: W=30, 50 iterations, Adam lr 0.1).
@@ -178,8 +183,7 @@ class ERSConfig:
     def __post_init__(self) -> None:
         self.window = _integer_at_least("ers.window (W)", self.window, 1)
         self.iterations = _integer_at_least("ers.iterations", self.iterations, 1)
-        if not (_is_number(self.lr) and math.isfinite(self.lr) and self.lr > 0):
-            raise ValueError(f"ers.lr must be a finite number > 0, got {self.lr!r}")
+        _check_positive("ers.lr", self.lr)
         if self.modality not in MODALITIES:
             raise ValueError(f"ers.modality must be one of {MODALITIES}, got {self.modality!r}")
         for key in ("vision_weight", "motor_weight"):
@@ -204,8 +208,7 @@ class ERSConfig:
                         f"ers.start_layers ({m}) must be a subset of ers.layers ({m}: {list(self.layers_for(m))}): "
                         f"{extra} would be optimised at the sequence start only"
                     )
-        if not (_is_number(self.subspace_scale) and math.isfinite(self.subspace_scale) and self.subspace_scale > 0):
-            raise ValueError(f"ers.subspace_scale must be a finite number > 0, got {self.subspace_scale!r}")
+        _check_positive("ers.subspace_scale", self.subspace_scale)
         if self.subspace is not None:
             self.subspace = self._subspace_mapping(self.subspace)
             if not any(self.subspace_for(m) for m in MODALITIES):
