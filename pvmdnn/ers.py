@@ -435,7 +435,7 @@ class StateSubspace:
             index = torch.arange(vision.shape[0], device=vision.device)
         with torch.no_grad():
             u0 = network.learned_initial_internal(index)
-            r = network.rollout(u0, vision.shape[1], "closed", vision[:, :1], motor[:, :1], record=tuple(components))
+            r = network.imagine(u0, vision[:, 0], motor[:, 0], vision.shape[1], record=tuple(components))
         return cls.from_states(r.internal, components)
 
 
