@@ -82,6 +82,7 @@ model:
       subspace:                  # ERS on proprioception moves V_S only along the 32 principal directions
         motor: {VS: 32}          # of V_S in the training primitives' closed-loop runs, not unit by unit
       subspace_scale: 2.0        # an Adam step of lr moves 2 lr standard deviations along a direction
+      subspace_prior: 1.0        # and a penalty pulls V_S towards the nearest of those training states
     test_steps: null                             # every step of the 4 ERS test sequences
     recognition_layers:          # each modality's conditions are recognised on their pathway (docs/results.md)
       vision: [VS, PS]           # the slow layers

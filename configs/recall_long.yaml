@@ -33,3 +33,4 @@ model:
       start_layers: {motor: [PF, PM, PS]}                       # ...but only once its window leaves t = 0
       subspace: null                                            # unit by unit, as documented, not in
       subspace_scale: 1.0                                       # quick.yaml's subspace
+      subspace_prior: 0.0

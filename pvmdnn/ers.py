@@ -44,7 +44,8 @@ Design choices (documented deviations / specifics):
 * Optional, not in the paper (``ERSConfig.subspace``): a layer's U_s can be moved only along the
   leading principal directions of its states in the training primitives' closed-loop runs
   (:class:`StateSubspace`), Adam updating the coordinates along them instead of the units:
-  U_s = U_s^warm + Σ_j z_j scale σ_j e_j.
+  U_s = U_s^warm + Σ_j z_j scale σ_j e_j; ``ERSConfig.subspace_prior`` adds a penalty pulling U_s
+  towards the nearest of those training states.
 * Losses are summed over the batch and Adam is element-wise, so batch elements are
   independent: a batch gives the same result as running its elements one by one (up to
   floating-point summation order), and several conditions can run in one batch via
@@ -162,6 +163,17 @@ class ERSConfig:
             proprioception can only move V_S among the states the primitives use.
         subspace_scale: ``scale`` above: the step of one coordinate in standard deviations
             (Adam's steps are about ``lr`` in z), > 0.
+        subspace_prior: λ >= 0, the weight of a penalty added to the window error of the
+            elements that move a layer within its subspace: for each such layer
+
+                λ · min_j ||U_s - M_j||² / Σ_d Var(M)_d,
+
+            the squared distance from the window's initial state to the nearest M_j of the
+            layer's states in the training primitives' closed-loop runs (the states the
+            subspace was taken from: every primitive at every step), in units of their total
+            variance. The subspace keeps U_s within the span of those states; the penalty pulls
+            it towards the states themselves, a primitive at one of its phases. 0 (default): none.
+            Needs ``subspace``.
     """
 
     window: int = 30
@@ -179,6 +191,7 @@ class ERSConfig:
     start_layers: tuple[str, ...] | dict[str, tuple[str, ...]] | None = None
     subspace: dict[str, int] | dict[str, dict[str, int]] | None = None
     subspace_scale: float = 1.0
+    subspace_prior: float = 0.0
 
     def __post_init__(self) -> None:
         self.window = _integer_at_least("ers.window (W)", self.window, 1)
@@ -209,6 +222,8 @@ class ERSConfig:
                         f"{extra} would be optimised at the sequence start only"
                     )
         _check_positive("ers.subspace_scale", self.subspace_scale)
+        if not (_is_number(self.subspace_prior) and math.isfinite(self.subspace_prior) and self.subspace_prior >= 0):
+            raise ValueError(f"ers.subspace_prior must be a finite number >= 0, got {self.subspace_prior!r}")
         if self.subspace is not None:
             self.subspace = self._subspace_mapping(self.subspace)
             if not any(self.subspace_for(m) for m in MODALITIES):
@@ -220,6 +235,11 @@ class ERSConfig:
                         f"ers.subspace ({m}) names {outside}, which ers.layers ({m}: {list(self.layers_for(m))}) "
                         "does not optimise"
                     )
+        if self.subspace_prior > 0 and self.subspace is None:
+            raise ValueError(
+                f"ers.subspace_prior ({self.subspace_prior}) pulls the layers of ers.subspace towards their training "
+                "states, but ers.subspace names none; set ers.subspace (e.g. {motor: {VS: 32}}) or subspace_prior: 0"
+            )
         if self.unobserved_first_input not in ("prediction", "observation"):
             raise ValueError(
                 f"ers.unobserved_first_input must be 'prediction' or 'observation', got {self.unobserved_first_input!r}"
@@ -386,9 +406,12 @@ class StateSubspace:
             σ_j e_j, the j-th principal direction e_j (unit norm) of the centred states times
             their standard deviation σ_j along it, in decreasing σ_j (zero columns where the
             states span fewer than K directions).
+        states: layer -> (M, D), the states the directions were taken from (for
+            ``ERSConfig.subspace_prior``); ``None`` when not kept.
     """
 
     directions: dict[str, Tensor]
+    states: dict[str, Tensor] | None = None
 
     @classmethod
     def from_states(cls, internal: dict[str, Tensor], components: dict[str, int]) -> StateSubspace:
@@ -398,11 +421,12 @@ class StateSubspace:
             internal: layer -> u over time, (N, T, *layer_shape) (e.g. ``Rollout.internal``).
             components: layer -> K, the number of directions to keep.
         """
-        out = {}
+        out, states = {}, {}
         for k, n in components.items():
             if k not in internal:
                 raise ValueError(f"no internal states of layer {k} to take its subspace from; got {sorted(internal)}")
             x = internal[k].detach().flatten(2).flatten(0, 1)  # (N T, D)
+            states[k] = x
             if n > x.shape[1]:
                 raise ValueError(f"ers.subspace: layer {k} has {x.shape[1]} units, fewer than the {n} components asked")
             x = x - x.mean(0)
@@ -412,7 +436,7 @@ class StateSubspace:
             r = min(n, vh.shape[0])
             d[:, :r] = vh[:r].t() * std[:r]
             out[k] = d
-        return cls(out)
+        return cls(out, states)
 
     @classmethod
     def from_network(
@@ -448,12 +472,16 @@ class SubspaceCoordinates:
         inside: Whether element b moves this layer within the subspace, (B, 1, ...) bool.
         columns: 0/1 per element and coordinate, (B, K): the first K_b of them are used.
         directions: scale · σ_j e_j as columns, (D, K).
+        states: The layer's training states M_j for ``ERSConfig.subspace_prior``, (M, D); ``None`` without it.
+        variance: Their total variance Σ_d Var(M)_d, a 0-d tensor; ``None`` without it.
     """
 
     z: Tensor
     inside: Tensor
     columns: Tensor
     directions: Tensor
+    states: Tensor | None = None
+    variance: Tensor | None = None
 
 
 ProgressFn = Callable[[int, int, Tensor], None]
@@ -520,6 +548,13 @@ class ErrorRegression:
             short = {k: n for k, n in need.items() if have.get(k, 0) < n}
             if short:
                 raise ValueError(f"ers.subspace asks for {short} components; the StateSubspace holds {have}")
+            if self.config.subspace_prior > 0:
+                missing = [k for k in need if subspace.states is None or k not in subspace.states]
+                if missing:
+                    raise ValueError(
+                        f"ers.subspace_prior needs the training states of {missing}; the StateSubspace holds none "
+                        "(make it with StateSubspace.from_states or from_network)"
+                    )
 
     # ------------------------------------------------------------------ helpers
     def modality_weights(self, modality: str | Sequence[str] | Tensor | None, batch_size: int, like: Tensor) -> Tensor:
@@ -606,7 +641,9 @@ class ErrorRegression:
             inside = x.new_tensor([c > 0 for c in counts], dtype=torch.bool).view(-1, *([1] * (x.dim() - 1)))
             directions = self.subspace.directions[k][:, :n_max].to(x) * cfg.subspace_scale  # (D, K)
             z = x.new_zeros(x.shape[0], n_max).requires_grad_(True)
-            out[k] = SubspaceCoordinates(z, inside, columns, directions)
+            states = self.subspace.states[k].to(x) if cfg.subspace_prior > 0 else None
+            variance = None if states is None else states.var(0).sum()
+            out[k] = SubspaceCoordinates(z, inside, columns, directions, states, variance)
         return out
 
     @staticmethod
@@ -620,6 +657,21 @@ class ErrorRegression:
         for k, c in coords.items():
             u[k] = torch.where(c.inside, base[k] + (c.z @ c.directions.t()).view_as(base[k]), params[k])
         return u
+
+    @staticmethod
+    def nearest_state_penalty(u: dict[str, Tensor], coords: dict[str, SubspaceCoordinates]) -> Tensor:
+        """Σ_layers min_j ||U_s - M_j||² / Σ_d Var(M)_d per element, (B,) (``ERSConfig.subspace_prior``).
+
+        Zero for the elements that do not move a layer within its subspace.
+        """
+        total = None
+        for k, c in coords.items():
+            x = u[k].flatten(1)  # (B, D)
+            m = c.states  # (M, D)
+            d2 = (x.pow(2).sum(1, keepdim=True) - 2.0 * x @ m.t() + m.pow(2).sum(1)).amin(1)  # (B,)
+            d2 = torch.where(c.inside.flatten(), d2.clamp_min(0.0), 0.0) / c.variance
+            total = d2 if total is None else total + d2
+        return total
 
     def _window_state(self, u: dict[str, Tensor], start: int) -> State:
         """The window's initial State from U_s (see the module docstring for the activations)."""
@@ -737,7 +789,10 @@ class ErrorRegression:
             e = self._window_error(r, n, target_v, target_m, w)
             if i == 0:
                 before = e.detach()
-            e.sum().backward()  # summed over the batch: per-element gradients
+            loss = e.sum()  # summed over the batch: per-element gradients
+            if cfg.subspace_prior > 0 and coords:
+                loss = loss + cfg.subspace_prior * self.nearest_state_penalty(u, coords).sum()
+            loss.backward()
             if grad_masks:
                 for k, m in grad_masks.items():
                     if params[k].grad is not None:

@@ -2,7 +2,7 @@
 
     python scripts/ers.py --config CONFIG --ckpt_path CKPT [--condition ers_vision] \
         [--sequence 0] [--npz my.npz] [--window 30 --iterations 50 --lr 0.1] [--layers ...] \
-        [--subspace VS:32] [--steps N] [--out DIR]
+        [--subspace VS:32 [--subspace_prior 1.0]] [--steps N] [--out DIR]
 
 Writes ``<out>/fig3_<condition>.png`` (observed vs. predicted frames over time, joint
 trajectories, prediction error per step), ``<out>/fig4_<condition>.png`` (PCA of V_S, P_S and
@@ -60,6 +60,12 @@ def parse(argv: list[str] | None) -> tuple[argparse.Namespace, list[str]]:
         help="layers whose U_{t-W} moves only along the K principal directions of their training states (e.g. VS:32)",
     )
     p.add_argument("--subspace_scale", type=float, default=1.0, help="step of a direction in standard deviations")
+    p.add_argument(
+        "--subspace_prior",
+        type=float,
+        default=0.0,
+        help="weight of the pull of those layers towards their nearest training state (0: none)",
+    )
     p.add_argument("--steps", type=int, default=None, help="ERS time steps (default: the whole sequence)")
     p.add_argument("--out", default="ers_out")
     return p.parse_known_args(argv)
@@ -104,6 +110,7 @@ def main(argv: list[str] | None = None) -> dict:
         **({"start_layers": tuple(opts.start_layers)} if opts.start_layers else {}),
         **({"subspace": subspace_components(opts.subspace)} if opts.subspace else {}),
         subspace_scale=opts.subspace_scale,
+        subspace_prior=opts.subspace_prior,
     )
     train = dm.training_batch()
     target = recognition_target(net, train, dm.sequence_info["gesture"], layers=("VS", "PS"))

@@ -404,6 +404,7 @@ def main(argv: list[str] | None = None) -> dict:
         "unoptimised_start": config.unoptimised_start,
         "subspace": config.subspace,
         "subspace_scale": config.subspace_scale,
+        "subspace_prior": config.subspace_prior,
         "steps": opts.steps,
         "seconds": time.perf_counter() - start,
         "test_sequences": int(test["vision"].shape[0]),

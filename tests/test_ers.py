@@ -10,7 +10,14 @@ import pytest
 import torch
 
 from pvmdnn.config import ProprioceptivePathwayConfig, VisualPathwayConfig
-from pvmdnn.ers import ErrorRegression, ERSConfig, ERSDivergenceError, StateSubspace, entrain
+from pvmdnn.ers import (
+    ErrorRegression,
+    ERSConfig,
+    ERSDivergenceError,
+    StateSubspace,
+    SubspaceCoordinates,
+    entrain,
+)
 from pvmdnn.network import PVMDNN, prediction_errors
 
 torch.set_num_threads(1)
@@ -258,6 +265,10 @@ def test_entrainment_uses_only_the_named_modality(trained, modality, external, c
         ({"subspace": {"motor": {"VS": 4}}, "layers": {"motor": ("PF", "PM", "PS")}}, "ers.subspace"),
         ({"subspace_scale": 0.0}, "subspace_scale"),
         ({"subspace_scale": math.nan}, "subspace_scale"),
+        ({"subspace": {"VS": 4}, "subspace_prior": -1.0}, "subspace_prior"),
+        ({"subspace": {"VS": 4}, "subspace_prior": math.inf}, "subspace_prior"),
+        ({"subspace_prior": 1.0}, "subspace_prior"),  # a pull towards training states needs the subspace
+        ({"subspace": {}, "subspace_prior": 1.0}, "subspace_prior"),
     ],
 )
 def test_config_validation(kwargs, key):
@@ -520,3 +531,49 @@ def test_a_subspace_config_needs_a_subspace_with_enough_components(trained):
     with pytest.raises(ValueError, match="'PS': 1"):
         ErrorRegression(net, small_config(subspace={"PS": 1}), small)
     ErrorRegression(net, small_config(subspace={"VS": 1}), small)  # fewer components than it holds: fine
+
+
+def test_nearest_state_penalty_is_the_squared_distance_to_the_nearest_training_state():
+    g = torch.Generator().manual_seed(0)
+    states = torch.randn(7, 6, generator=g, dtype=torch.float64)
+    sub = StateSubspace.from_states({"VS": states.view(1, 7, 1, 2, 3)}, {"VS": 2})
+    torch.testing.assert_close(sub.states["VS"], states)  # kept as (N T, D)
+    u = torch.randn(3, 1, 2, 3, generator=g, dtype=torch.float64)
+    inside = torch.tensor([True, False, True]).view(3, 1, 1, 1)
+    total_var = states.var(0).sum()
+    coords = {"VS": SubspaceCoordinates(None, inside, None, None, states, total_var)}
+    got = ErrorRegression.nearest_state_penalty({"VS": u}, coords)
+    brute = torch.tensor([min(float(((x - m) ** 2).sum()) for m in states) for x in u.flatten(1)], dtype=torch.float64)
+    want = brute / total_var * torch.tensor([1.0, 0.0, 1.0], dtype=torch.float64)
+    torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-10)
+    on_a_state = ErrorRegression.nearest_state_penalty({"VS": states[4].view(1, 1, 2, 3)}, {"VS": coords["VS"]})
+    assert float(on_a_state[0]) < 1e-10
+
+
+def test_subspace_prior_pulls_the_window_start_towards_the_training_states(trained):
+    net, vision, motor = trained
+    net = copy.deepcopy(net).double()
+    v, m = vision.double(), motor.double()
+    sub = StateSubspace.from_network(net, v, m, {"VS": 3})
+    config = small_config(window=3, iterations=10, lr=0.1, modality="motor", subspace={"VS": 3}, subspace_scale=2.0)
+    steps = 8  # the window slides: V_S starts from the previous trajectory and ERS moves it
+    coords = {
+        "VS": SubspaceCoordinates(
+            None, torch.ones(1, 1, 1, 1, dtype=torch.bool), None, None, sub.states["VS"], sub.states["VS"].var(0).sum()
+        )
+    }
+
+    def distance(res):
+        return float(ErrorRegression.nearest_state_penalty({"VS": res.final_window_initial["VS"]}, coords)[0])
+
+    free = ErrorRegression(net, config, sub).run(v[1:2], m[1:2], steps=steps)
+    pulled = ErrorRegression(net, dataclasses.replace(config, subspace_prior=10.0), sub).run(
+        v[1:2], m[1:2], steps=steps
+    )
+    assert distance(pulled) < distance(free)
+    # The reported window errors are E_P alone: at t = 1 both runs start from the same neutral state.
+    assert pulled.window_error_initial[0, 1] == free.window_error_initial[0, 1]
+    assert not torch.allclose(pulled.final_window_initial["VS"], free.final_window_initial["VS"])
+    # The penalty needs the training states themselves, not only their directions.
+    with pytest.raises(ValueError, match="training states"):
+        ErrorRegression(net, dataclasses.replace(config, subspace_prior=1.0), StateSubspace(sub.directions))

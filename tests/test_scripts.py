@@ -83,6 +83,10 @@ def test_ers_script_passes_layers_and_start_layers(run_dir, tmp_path):
         run("--layers", "PF", "PM", "PS", "--start_layers", "VS")
     sub = run("--subspace", "VS:2", "--subspace_scale", "2")
     assert sub["vision_mse"] != run()["vision_mse"]  # V_S moved within its training states' subspace
+    pulled = run("--subspace", "VS:2", "--subspace_scale", "2", "--subspace_prior", "10")
+    assert pulled["vision_mse"] != sub["vision_mse"]  # and pulled towards the nearest of those states
+    with pytest.raises(ValueError, match="subspace_prior"):
+        run("--subspace_prior", "1")  # without a subspace
     with pytest.raises(SystemExit, match="LAYER:K"):
         run("--subspace", "VS")
     with pytest.raises(ValueError, match="ers.subspace"):
