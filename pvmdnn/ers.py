@@ -199,7 +199,7 @@ class ERSConfig:
         _check_positive("ers.lr", self.lr)
         if self.modality not in MODALITIES:
             raise ValueError(f"ers.modality must be one of {MODALITIES}, got {self.modality!r}")
-        for key in ("vision_weight", "motor_weight"):
+        for key in ("vision_weight", "motor_weight", "subspace_prior"):
             value = getattr(self, key)
             if not (_is_number(value) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"ers.{key} must be a finite number >= 0, got {value!r}")
@@ -222,8 +222,6 @@ class ERSConfig:
                         f"{extra} would be optimised at the sequence start only"
                     )
         _check_positive("ers.subspace_scale", self.subspace_scale)
-        if not (_is_number(self.subspace_prior) and math.isfinite(self.subspace_prior) and self.subspace_prior >= 0):
-            raise ValueError(f"ers.subspace_prior must be a finite number >= 0, got {self.subspace_prior!r}")
         if self.subspace is not None:
             self.subspace = self._subspace_mapping(self.subspace)
             if not any(self.subspace_for(m) for m in MODALITIES):
