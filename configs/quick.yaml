@@ -70,8 +70,8 @@ model:
     pathway_swap: 0.5            # half the sequences have their proprioceptive pathway swapped mid-sequence...
     aid_pathways: proprioceptive # ...(only that one), so it must learn to follow V_S to the sequence's primitive
     slow_state_penalty: 0.01     # keeps P_S out of the tanh's flat tails (it saturates without it)
-    ers:                         # W = 20, 10 iterations: cheaper than the paper's W = 30 / 50 iterations
-      window: 20
+    ers:                         # W = 25, 10 iterations: cheaper than the paper's W = 30 / 50 iterations
+      window: 25                 # (20 until December 17: 25 recalls the frames from the joints a little better)
       iterations: 10
       lr: 0.1
       layers:                    # the states each condition's ERS updates

@@ -143,7 +143,7 @@ def test_quick_yaml_is_quick_dec16_with_the_recall_from_vision_recipe():
     model = quick.model.init_args
     assert list(model.proprio.tau) == [2.0, 4.0, 16.0] and list(old.model.init_args.proprio.tau) == [2.0, 4.0, 8.0]
     assert model.pathway_swap == 0.5 and model.aid_pathways == "proprioceptive" and model.slow_state_penalty == 0.01
-    assert (model.ers.window, model.ers.iterations, model.ers.lr) == (20, 10, 0.1)
+    assert (model.ers.window, model.ers.iterations, model.ers.lr) == (25, 10, 0.1)
     assert {k: list(v) for k, v in model.ers.layers.items()} == {
         "vision": ["VF", "VM", "VS"],
         "motor": ["VS", "PF", "PM", "PS"],
