@@ -5,7 +5,7 @@
 # that version is configs/quick_dec16.yaml.
 seed_everything: 0
 trainer:
-  max_epochs: 900                # the schedule's length; the cap below ends it at epoch 560-730 on the 2-core machine
+  max_epochs: 900                # the schedule's length; the cap below ends it at epoch 590-730 on the 2-core machine
                                  # (at 429 on a slow hour: before teacher forcing ends, too few; docs/results.md)
   max_time: "00:00:20:00"        # stop after 20 minutes whatever the epoch (days:hours:minutes:seconds); the best
                                  # checkpoint, epoch 711, is the uncapped run's too (docs/results.md)
