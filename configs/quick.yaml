@@ -5,10 +5,9 @@
 # that version is configs/quick_dec16.yaml.
 seed_everything: 0
 trainer:
-  max_epochs: 900                # the schedule's length; the cap below ends it at epoch 590-730 on the 2-core machine
-                                 # (at 429 on a slow hour: before teacher forcing ends, too few; docs/results.md)
-  max_time: "00:00:20:00"        # stop after 20 minutes whatever the epoch (days:hours:minutes:seconds); the best
-                                 # checkpoint, epoch 711, is the uncapped run's too (docs/results.md)
+  max_epochs: 900                # the schedule's length on a machine fast enough for it in 20 minutes; on a slower
+                                 # one TimeBudgetSchedule (below) shrinks it to the epochs that fit (docs/results.md)
+  max_time: "00:00:20:00"        # stop after 20 minutes whatever the epoch (days:hours:minutes:seconds)
   accelerator: auto
   devices: 1
   inference_mode: false          # ERS in trainer.test needs gradients
@@ -23,6 +22,8 @@ trainer:
     - class_path: pvmdnn.checkpointing.AtomicCheckpointIO   # a kill while saving never breaks last.ckpt
   callbacks:
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor   # lr-Adam in TensorBoard
+    - class_path: callbacks.TimeBudgetSchedule   # the cosine, β's ramp and max_epochs scaled to fit max_time
+      init_args: {warmup_epochs: 10, margin: 0.03}
     - class_path: callbacks.ClosedLoopCheckpoint   # a ModelCheckpoint ranking only epochs with teacher forcing off
       init_args:                 # the best epoch: best-<epoch>.ckpt (trainer.test after fit scores it)
         monitor: train/loss      # the paper validates on its training primitives: train/loss is that loss
