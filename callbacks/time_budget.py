@@ -8,6 +8,7 @@ from typing import Any
 import lightning as L
 from lightning.pytorch.callbacks import Timer
 from lightning.pytorch.utilities import rank_zero_info
+from torch.optim.lr_scheduler import CosineAnnealingLR
 
 
 def planned_epochs(epochs_done: int, seconds_per_epoch: float, seconds_left: float, max_epochs: int) -> int:
@@ -20,6 +21,21 @@ def planned_epochs(epochs_done: int, seconds_per_epoch: float, seconds_left: flo
         return max_epochs
     more = math.floor(max(seconds_left, 0.0) / seconds_per_epoch)
     return max(epochs_done, min(max_epochs, epochs_done + more))
+
+
+def _stretch_cosine(scheduler: CosineAnnealingLR, T_max: int) -> None:
+    """Set a cosine's length and its learning rates to the closed form at its current epoch under it.
+
+    ``lr = eta_min + (base_lr - eta_min) (1 + cos(π · last_epoch / T_max)) / 2``. The scheduler has
+    already stepped for the next epoch when ``on_train_epoch_end`` runs, and its own chained update
+    would carry an earlier plan's value on and miss ``eta_min`` at the new end, so the learning rate
+    is set here outright (a change of plan moves it by the difference of the two cosines there).
+    """
+    scheduler.T_max = T_max
+    progress = min(scheduler.last_epoch, T_max) / T_max
+    for group, base_lr in zip(scheduler.optimizer.param_groups, scheduler.base_lrs, strict=True):
+        group["lr"] = scheduler.eta_min + (base_lr - scheduler.eta_min) * (1 + math.cos(math.pi * progress)) / 2
+    scheduler._last_lr = [group["lr"] for group in scheduler.optimizer.param_groups]
 
 
 class TimeBudgetSchedule(L.Callback):
@@ -80,10 +96,11 @@ class TimeBudgetSchedule(L.Callback):
             self._max_epochs = max_epochs
             self._teacher_forcing_epochs = getattr(pl_module, "teacher_forcing_epochs", None)
         for config in trainer.lr_scheduler_configs:
-            if not hasattr(config.scheduler, "T_max"):
+            if not isinstance(config.scheduler, CosineAnnealingLR) or config.interval != "epoch":
                 raise ValueError(
-                    "TimeBudgetSchedule scales a cosine schedule's T_max (torch.optim.lr_scheduler."
-                    f"CosineAnnealingLR); model.lr_scheduler is {type(config.scheduler).__name__}"
+                    "TimeBudgetSchedule scales the T_max of a cosine stepped once an epoch (torch.optim."
+                    f"lr_scheduler.CosineAnnealingLR); model.lr_scheduler is {type(config.scheduler).__name__}"
+                    f" stepped every {config.interval}"
                 )
         if self.planned is not None:  # resumed: go on with the checkpoint's plan
             self._apply(trainer, pl_module, self.planned, self.teacher_forcing_epochs)
@@ -125,7 +142,7 @@ class TimeBudgetSchedule(L.Callback):
         self.planned, self.teacher_forcing_epochs = planned, tf_epochs
         trainer.fit_loop.max_epochs = planned
         for config in trainer.lr_scheduler_configs:
-            config.scheduler.T_max = planned
+            _stretch_cosine(config.scheduler, planned)
         if tf_epochs is not None:
             pl_module.teacher_forcing_epochs = tf_epochs
 

@@ -4,7 +4,8 @@
 # targets on one network"). About 1.5 hours on the 2-core machine (some 40 epochs a minute), and 10 minutes
 # of trainer.test:
 #   python scripts/fit.py --config configs/quick.yaml --config configs/recall_long.yaml
-# (the same config as quick_dec16.yaml + recall_vision.yaml + this overlay, the stack it was first run as)
+# (the same config as quick_dec16.yaml + recall_vision.yaml + this overlay, the stack it was first run as,
+#  but for quick.yaml's TimeBudgetSchedule, which shrinks the schedule only where 3600 epochs miss max_time)
 # ("D-long", which recalls the frames from the joints on the default test sequences too: add
 #  --model.init_args.pathway_reset 0.5)
 trainer:

@@ -88,10 +88,15 @@ def test_the_long_recall_overlay_is_recall_vision_four_times_longer_with_visual_
     """configs/recall_long.yaml: C-long of docs/results.md, stacked on quick.yaml."""
     base = parse("quick.yaml")
     cli = parse("quick.yaml", "recall_long.yaml")
-    # the stack C-long was first trained and documented as gives the same config
-    assert without(cli, "config") == without(
-        parse("quick_dec16.yaml", "recall_vision.yaml", "recall_long.yaml"), "config"
-    )
+    # the stack C-long was first trained and documented as gives the same config, but for quick.yaml's
+    # TimeBudgetSchedule (since December 17; it changes nothing where 3600 epochs fit into max_time)
+    documented = parse("quick_dec16.yaml", "recall_vision.yaml", "recall_long.yaml")
+    assert without(cli, "config", "trainer.callbacks") == without(documented, "config", "trainer.callbacks")
+    callbacks = [c.class_path for c in cli.trainer.callbacks]
+    assert [c for c in callbacks if c != "callbacks.TimeBudgetSchedule"] == [
+        c.class_path for c in documented.trainer.callbacks
+    ]
+    assert "callbacks.TimeBudgetSchedule" in callbacks
     model, ref = cli.model.init_args, base.model.init_args
     assert cli.trainer.max_epochs == model.lr_scheduler.init_args.T_max == 3600
     assert model.lr_scheduler.init_args.eta_min == ref.lr_scheduler.init_args.eta_min
@@ -149,9 +154,12 @@ def test_quick_yaml_is_quick_dec16_with_the_recall_from_vision_recipe():
         "motor": ["VS", "PF", "PM", "PS"],
     }
     assert {k: list(v) for k, v in model.ers.start_layers.items()} == {"motor": ["PF", "PM", "PS"]}
-    # the training is recall_vision.yaml's exactly; only trainer.test's ERS, the time cap and the run's name differ
-    differ = ("config", "model.init_args.ers", "trainer.max_time", "trainer.logger.init_args.name")
+    # the training is recall_vision.yaml's exactly; only trainer.test's ERS, the time cap, the schedule's fit
+    # into it (TimeBudgetSchedule, since December 17) and the run's name differ
+    differ = ("config", "model.init_args.ers", "trainer.max_time", "trainer.logger.init_args.name", "trainer.callbacks")
     assert without(quick, *differ) == without(stacked, *differ)
+    budget = [c for c in quick.trainer.callbacks if c.class_path == "callbacks.TimeBudgetSchedule"]
+    assert len(budget) == 1 and [c for c in quick.trainer.callbacks if c not in budget] == stacked.trainer.callbacks
     assert quick.trainer.max_time == old.trainer.max_time == "00:00:20:00"
     assert quick.trainer.logger.init_args.name == old.trainer.logger.init_args.name == "quick"
     assert old.model.init_args.pathway_swap == 0.0 and old.model.init_args.ers.window == 10
