@@ -58,9 +58,10 @@ class TimeBudgetSchedule(L.Callback):
 
     The plan is logged as ``train/planned_epochs`` and kept in checkpoints, so a resumed run goes on
     with it; rank 0's plan is broadcast, so every DDP process stops at the same epoch. Without
-    ``trainer.max_time`` the callback does nothing. A planned run is reproduced epoch for epoch by
-    the same config with ``trainer.max_epochs``, the scheduler's ``T_max`` and
-    ``model.teacher_forcing_epochs`` set to the logged plan and this callback removed.
+    ``trainer.max_time`` the callback does nothing. The same config with ``trainer.max_time: null``
+    and ``trainer.max_epochs``, the scheduler's ``T_max`` and ``model.teacher_forcing_epochs`` set to
+    the final plan trains a similar schedule without the clock (the same one only where the plan
+    never changed: each change moves the learning rate onto the new cosine).
 
     Args:
         warmup_epochs: Epochs trained before the first plan (the first epoch's time is not counted:
