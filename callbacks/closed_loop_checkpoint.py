@@ -23,7 +23,11 @@ class ClosedLoopCheckpoint(ModelCheckpoint):
     lower than that of any closed-loop epoch: a plain ``ModelCheckpoint(monitor="train/loss")`` may then
     keep a half-trained, teacher-forced network as "best" (it happened with ``teacher_forcing_epochs``
     at half of 3600 epochs, docs/results.md). This callback does nothing while β > 0 and behaves as
-    ``ModelCheckpoint`` (same arguments) from the first closed-loop epoch on. If every epoch of a
+    ``ModelCheckpoint`` (same arguments) from the first closed-loop epoch on. The configs monitor
+    ``train/epoch_loss``, the mean over the epoch's batches: the last batch's ``train/loss`` (what a
+    per-step metric holds at the epoch's end) depends on which sequences that batch drew and on its
+    training aids' draws, and picked one epoch (327) in three different quick.yaml runs
+    (docs/results.md). If every epoch of a
     fit was teacher-forced it has saved nothing and says so.
     """
 

@@ -521,6 +521,9 @@ class PVMDNNModule(L.LightningModule):
         if self.teacher_forcing > 0:
             self.log("train/teacher_forcing", beta, batch_size=bs)
         self.log("train/loss", loss, prog_bar=True, batch_size=bs)
+        # the mean over the epoch's batches (every training sequence once): what ClosedLoopCheckpoint ranks,
+        # not the last batch's train/loss, which the batch's sequences and its aid draws sway
+        self.log("train/epoch_loss", loss, on_step=False, on_epoch=True, batch_size=bs, sync_dist=True)
         self.log("train/E_V", e_v, batch_size=bs)
         self.log("train/E_P", e_p, batch_size=bs)
         if batch_idx == 0 and self.current_epoch % self.image_log_every_n_epochs == 0:

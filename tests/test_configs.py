@@ -159,7 +159,11 @@ def test_quick_yaml_is_quick_dec16_with_the_recall_from_vision_recipe():
     differ = ("config", "model.init_args.ers", "trainer.max_time", "trainer.logger.init_args.name", "trainer.callbacks")
     assert without(quick, *differ) == without(stacked, *differ)
     budget = [c for c in quick.trainer.callbacks if c.class_path == "callbacks.TimeBudgetSchedule"]
-    assert len(budget) == 1 and [c for c in quick.trainer.callbacks if c not in budget] == stacked.trainer.callbacks
+    others = [c for c in quick.trainer.callbacks if c not in budget]
+    assert len(budget) == 1 and [c.class_path for c in others] == [c.class_path for c in stacked.trainer.callbacks]
+    # and the best checkpoint ranks the epoch's mean loss (since December 17), not the last batch's
+    (best,) = [c for c in others if c.class_path == "callbacks.ClosedLoopCheckpoint"]
+    assert best.init_args.monitor == "train/epoch_loss"
     assert quick.trainer.max_time == old.trainer.max_time == "00:00:20:00"
     assert quick.trainer.logger.init_args.name == old.trainer.logger.init_args.name == "quick"
     assert old.model.init_args.pathway_swap == 0.0 and old.model.init_args.ers.window == 10

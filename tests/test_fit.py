@@ -24,7 +24,9 @@ def events(log_dir) -> EventAccumulator:
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory, tiny_data_dir):
     tmp = tmp_path_factory.mktemp("fit")
-    cli = load_script("fit").main(tiny_args(tmp, tiny_data_dir, "--trainer.max_epochs", "40"))
+    # two batches of two primitives an epoch, so that an epoch's mean loss differs from its last batch's
+    args = tiny_args(tmp, tiny_data_dir, "--trainer.max_epochs", "40", "--data.init_args.batch_size", "2")
+    cli = load_script("fit").main(args)
     return cli, tmp
 
 
@@ -74,10 +76,15 @@ def test_last_checkpoint_is_the_final_epoch_and_best_the_lowest_closed_loop_loss
     assert last["epoch"] == 39  # 0-based: saved after the final epoch, whether or not its loss was the best
     (best_path,) = ckpt_dir.glob("best-*.ckpt")
     best_epoch = int(best_path.stem.removeprefix("best-epoch="))
-    # train/loss is logged per step; the checkpoint monitors its value at each epoch's end (the last step)
-    loss = [e.value for e in events(Path(cli.trainer.logger.log_dir)).Scalars("train/loss")]
+    # train/loss is logged per step; the checkpoint monitors train/epoch_loss, its mean over the epoch's steps
+    acc = events(Path(cli.trainer.logger.log_dir))
+    loss = [e.value for e in acc.Scalars("train/loss")]
     per_epoch = len(loss) // 40
-    epoch_end_loss = [loss[(i + 1) * per_epoch - 1] for i in range(40)]
+    assert per_epoch > 1, "tiny.yaml should have several batches an epoch, or the mean is the last batch"
+    epoch_mean = [sum(loss[i * per_epoch : (i + 1) * per_epoch]) / per_epoch for i in range(40)]
+    logged = [e.value for e in acc.Scalars("train/epoch_loss")]
+    assert logged == pytest.approx(epoch_mean, rel=1e-5)  # equal batches: the weighted mean is the plain one
+    epoch_end_loss = epoch_mean
     # only the closed-loop epochs are ranked (ClosedLoopCheckpoint): β > 0 before epoch 20 in tiny.yaml
     first_closed = cli.model.teacher_forcing_epochs
     assert first_closed == 20
