@@ -83,7 +83,7 @@ class TimeBudgetSchedule(L.Callback):
     # -- set-up ---------------------------------------------------------------------------------------
     def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         timers = [cb for cb in trainer.callbacks if isinstance(cb, Timer)]
-        self._timer = timers[0] if timers and timers[0]._duration is not None else None
+        self._timer = timers[0] if timers and timers[0].time_remaining() is not None else None
         self._reference: tuple[int, float] | None = None  # (epochs done, seconds elapsed) at the first epoch's end
         if self._timer is None:
             rank_zero_info("TimeBudgetSchedule: no trainer.max_time, the schedule stays as configured")
@@ -129,7 +129,7 @@ class TimeBudgetSchedule(L.Callback):
                     f" (configured {self._max_epochs}), teacher forcing until epoch {tf_epochs}"
                 )
             self._apply(trainer, pl_module, planned, tf_epochs)
-        pl_module.log("train/planned_epochs", float(planned), on_epoch=True, on_step=False)
+        pl_module.log("train/planned_epochs", float(planned), on_epoch=True, on_step=False, sync_dist=True)
 
     def _closed_loop_start(self, epoch: int, planned: int, pl_module: L.LightningModule) -> int | None:
         """``teacher_forcing_epochs`` under a plan of ``planned`` epochs, ``epoch`` having just been trained."""
