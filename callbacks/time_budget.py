@@ -42,17 +42,17 @@ class TimeBudgetSchedule(L.Callback):
     """Shrink the schedule so that it ends within ``trainer.max_time``, not wherever the clock stops it.
 
     A config's schedule is written in epochs: the learning rate's cosine reaches ``eta_min`` at
-    ``T_max`` (``trainer.max_epochs``) and teacher forcing's β falls to 0 at
+    ``T_max`` (quick.yaml: ``trainer.max_epochs``) and teacher forcing's β falls to 0 at
     ``model.teacher_forcing_epochs``. Under a time cap a machine slower than the one the config was
     written for stops part way through: with ``configs/quick.yaml`` (900 epochs, β = 0 from epoch
     450) a 2-core machine on a slow hour stopped at epoch 429, before any closed-loop epoch, and
     Experiment 1 was not met (docs/results.md). This callback measures the seconds per epoch
     (validation included) and, from ``warmup_epochs`` on, after every epoch plans the number of
     epochs N that fit into the time left (:func:`planned_epochs`, never more than ``max_epochs``).
-    It then sets ``trainer.fit_loop.max_epochs = N``, the cosine's ``T_max = N`` and
-    ``teacher_forcing_epochs`` to the same fraction of N as the config's of ``max_epochs`` (450 of
-    900: N/2), so that the closed-loop phase and the annealed learning rate both come before the
-    cap. On a machine fast enough for ``max_epochs`` nothing changes. Once β has reached 0 the
+    It then sets ``trainer.fit_loop.max_epochs = N`` and scales the cosine's ``T_max`` and
+    ``teacher_forcing_epochs`` by N / ``max_epochs`` (quick.yaml: T_max 900 → N, 450 → N/2), so that
+    the closed-loop phase and the annealed learning rate both come before the cap. On a machine
+    fast enough for ``max_epochs`` nothing changes. Once β has reached 0 the
     closed-loop phase is not moved again, and β > 0 is never switched off retroactively for the
     epoch just trained (``ClosedLoopCheckpoint`` ranks it after this callback).
 
@@ -93,9 +93,6 @@ class TimeBudgetSchedule(L.Callback):
             raise ValueError(
                 f"TimeBudgetSchedule needs trainer.max_epochs >= 1 (the schedule's length), got {max_epochs}"
             )
-        if not hasattr(self, "_max_epochs"):  # the config's, kept over a resume (load_state_dict sets it)
-            self._max_epochs = max_epochs
-            self._teacher_forcing_epochs = getattr(pl_module, "teacher_forcing_epochs", None)
         for config in trainer.lr_scheduler_configs:
             if not isinstance(config.scheduler, CosineAnnealingLR) or config.interval != "epoch":
                 raise ValueError(
@@ -103,6 +100,10 @@ class TimeBudgetSchedule(L.Callback):
                     f"lr_scheduler.CosineAnnealingLR); model.lr_scheduler is {type(config.scheduler).__name__}"
                     f" stepped every {config.interval}"
                 )
+        if not hasattr(self, "_max_epochs"):  # the config's, kept over a resume (load_state_dict sets them)
+            self._max_epochs = max_epochs
+            self._teacher_forcing_epochs = getattr(pl_module, "teacher_forcing_epochs", None)
+            self._t_max = [config.scheduler.T_max for config in trainer.lr_scheduler_configs]
         if self.planned is not None:  # resumed: go on with the checkpoint's plan
             self._apply(trainer, pl_module, self.planned, self.teacher_forcing_epochs)
 
@@ -142,8 +143,10 @@ class TimeBudgetSchedule(L.Callback):
     def _apply(self, trainer: L.Trainer, pl_module: L.LightningModule, planned: int, tf_epochs: int | None) -> None:
         self.planned, self.teacher_forcing_epochs = planned, tf_epochs
         trainer.fit_loop.max_epochs = planned
-        for config in trainer.lr_scheduler_configs:
-            _stretch_cosine(config.scheduler, planned)
+        for config, t_max in zip(trainer.lr_scheduler_configs, self._t_max, strict=True):
+            scaled = max(1, round(t_max * planned / self._max_epochs))  # t_max itself where the plan is the config
+            if scaled != config.scheduler.T_max:
+                _stretch_cosine(config.scheduler, scaled)
         if tf_epochs is not None:
             pl_module.teacher_forcing_epochs = tf_epochs
 
@@ -151,7 +154,11 @@ class TimeBudgetSchedule(L.Callback):
     def state_dict(self) -> dict[str, Any]:
         state = {"planned": self.planned, "teacher_forcing_epochs": self.teacher_forcing_epochs}
         if hasattr(self, "_max_epochs"):
-            state |= {"max_epochs": self._max_epochs, "configured_teacher_forcing_epochs": self._teacher_forcing_epochs}
+            state |= {
+                "max_epochs": self._max_epochs,
+                "configured_teacher_forcing_epochs": self._teacher_forcing_epochs,
+                "configured_T_max": self._t_max,
+            }
         return state
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
@@ -159,3 +166,4 @@ class TimeBudgetSchedule(L.Callback):
         if "max_epochs" in state_dict:
             self._max_epochs = state_dict["max_epochs"]
             self._teacher_forcing_epochs = state_dict["configured_teacher_forcing_epochs"]
+            self._t_max = state_dict["configured_T_max"]

@@ -128,6 +128,20 @@ def test_without_max_time_the_schedule_stays_as_configured(tiny_data_dir, tmp_pa
     assert cli.trainer.lr_scheduler_configs[0].scheduler.T_max == 40 and cli.model.teacher_forcing_epochs == 20
 
 
+def test_where_the_configured_epochs_fit_nothing_changes(tiny_data_dir, tmp_path):
+    """tiny.yaml's cosine is longer than its run (T_max 40, 12 epochs): a plan of all 12 keeps it so."""
+    callback = {"class_path": "callbacks.TimeBudgetSchedule", "init_args": {"warmup_epochs": 3}}
+    args = ["--trainer.max_epochs", "12", "--trainer.max_time", "00:00:05:00", "--test_after_fit", "false"]
+    cli = load_script("fit").main(
+        tiny_args(tmp_path, tiny_data_dir, *args, f"--trainer.callbacks+={json.dumps(callback)}")
+    )
+    assert the(TimeBudgetSchedule, cli.trainer).planned == 12 == cli.trainer.current_epoch
+    assert cli.trainer.lr_scheduler_configs[0].scheduler.T_max == 40 and cli.model.teacher_forcing_epochs == 20
+    # the learning rate followed tiny.yaml's cosine over 40 epochs: after 12 steps
+    expected = 0.001 + (0.01 - 0.001) * (1 + math.cos(math.pi * 12 / 40)) / 2
+    assert cli.trainer.optimizers[0].param_groups[0]["lr"] == pytest.approx(expected, rel=1e-6)
+
+
 def test_a_schedule_without_t_max_is_refused_before_training(tiny_data_dir, tmp_path):
     step_lr = {"class_path": "torch.optim.lr_scheduler.StepLR", "init_args": {"step_size": 10}}
     with pytest.raises(ValueError, match="CosineAnnealingLR.*StepLR"):
