@@ -14,6 +14,21 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from pvmdnn.evaluation import CONDITIONS, METRICS
 
 
+def two_process_fit(tmp_path, args: list[str]) -> subprocess.CompletedProcess:
+    """Run scripts/fit.py with ``args`` (two DDP processes over gloo) in ``tmp_path``; it must exit 0."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "fit.py"), *args],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return proc
+
+
 def test_two_process_ddp_fit_validate_and_test(tmp_path, tiny_data_dir):
     args = tiny_args(
         tmp_path,
@@ -29,16 +44,7 @@ def test_two_process_ddp_fit_validate_and_test(tmp_path, tiny_data_dir):
         "--model.init_args.ers.subspace",
         "{motor: {VS: 2}}",  # each rank builds the state subspace from the training sequences
     )
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / "fit.py"), *args],
-        cwd=tmp_path,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    two_process_fit(tmp_path, args)
     runs = sorted((tmp_path / "runs" / "tiny").glob("version_*"))
     assert len(runs) == 1, runs  # rank 0 alone logs
     acc = EventAccumulator(str(runs[0]))
@@ -71,16 +77,7 @@ def test_two_processes_stop_at_the_same_planned_epoch(tmp_path, tiny_data_dir):
         "--test_after_fit",
         "false",
     )
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / "fit.py"), *args],
-        cwd=tmp_path,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    proc = two_process_fit(tmp_path, args)
     # rank 0's exit code alone would not show a rank that trained on alone and lost its peer
     assert "Traceback" not in proc.stderr, proc.stderr[-3000:]
     last = torch.load(next((tmp_path / "runs").rglob("last.ckpt")), weights_only=False)
