@@ -104,6 +104,10 @@ class TimeBudgetSchedule(L.Callback):
             self._max_epochs = max_epochs
             self._teacher_forcing_epochs = getattr(pl_module, "teacher_forcing_epochs", None)
             self._t_max = [config.scheduler.T_max for config in trainer.lr_scheduler_configs]
+        elif not hasattr(self, "_t_max"):  # a checkpoint from before configured_T_max was kept: the restored
+            # cosine is the configured one scaled by planned / max_epochs (or the configured one, unplanned)
+            scale = self._max_epochs / self.planned if self.planned else 1.0
+            self._t_max = [round(config.scheduler.T_max * scale) for config in trainer.lr_scheduler_configs]
         if self.planned is not None:  # resumed: go on with the checkpoint's plan
             self._apply(trainer, pl_module, self.planned, self.teacher_forcing_epochs)
 
@@ -162,8 +166,10 @@ class TimeBudgetSchedule(L.Callback):
         return state
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        self.planned, self.teacher_forcing_epochs = state_dict["planned"], state_dict["teacher_forcing_epochs"]
+        # .get: checkpoints of earlier versions of this callback lack some keys (testing one must not fail)
+        self.planned, self.teacher_forcing_epochs = state_dict.get("planned"), state_dict.get("teacher_forcing_epochs")
         if "max_epochs" in state_dict:
             self._max_epochs = state_dict["max_epochs"]
-            self._teacher_forcing_epochs = state_dict["configured_teacher_forcing_epochs"]
-            self._t_max = state_dict["configured_T_max"]
+            self._teacher_forcing_epochs = state_dict.get("configured_teacher_forcing_epochs")
+            if "configured_T_max" in state_dict:
+                self._t_max = state_dict["configured_T_max"]

@@ -79,9 +79,10 @@ def test_the_plan_not_the_clock_ends_training_with_the_schedule_completed(budget
     assert scheduler.T_max == planned
     lr_last = trainer.optimizers[0].param_groups[0]["lr"]
     assert lr_last == pytest.approx(0.001, abs=1e-6)  # stepped after the last epoch: the cosine's end
-    # β's ramp was scaled to the configured half of the plan (the plan of the epoch β reached 0, which
-    # later epochs' plans no longer move): its closed-loop phase came, and was ranked
-    assert 0.3 * planned <= module.teacher_forcing_epochs <= 0.7 * planned
+    # β's ramp was scaled to the configured half of the plan of the epoch β reached 0, which later plans no
+    # longer move (a machine that slows down after it shrinks the plan, not that phase): its closed-loop phase
+    # came, and was ranked
+    assert 0.3 * planned <= module.teacher_forcing_epochs < planned
     assert module.current_teacher_forcing() == 0.0
     best = the(ClosedLoopCheckpoint, trainer)
     assert best.best_model_path, "no closed-loop epoch was ranked"
@@ -109,6 +110,25 @@ def test_a_resumed_run_goes_on_with_the_checkpoints_plan(budget_run, tiny_data_d
     )
     assert again.trainer.current_epoch == planned
     assert again.model.teacher_forcing_epochs == cli.model.teacher_forcing_epochs
+
+
+def test_a_checkpoint_of_an_earlier_version_resumes_and_tests(budget_run, tiny_data_dir, tmp_path):
+    """A state written before ``configured_T_max`` was kept (main until December 17) still loads."""
+    tmp, cli = budget_run
+    planned = the(TimeBudgetSchedule, cli.trainer).planned
+    ckpt = torch.load(next((tmp / "runs").rglob("last.ckpt")), weights_only=False)
+    del ckpt["callbacks"]["TimeBudgetSchedule"]["configured_T_max"]
+    old = tmp_path / "old.ckpt"
+    torch.save(ckpt, old)
+    again = load_script("fit").main(
+        budget_args(tmp_path, tiny_data_dir, "--ckpt_path", str(old), max_time="00:00:01:00")
+    )
+    assert again.trainer.current_epoch == planned
+    assert the(TimeBudgetSchedule, again.trainer)._t_max == [2000]  # the configured cosine, rebuilt from the plan
+    metrics = load_script("test").main(
+        budget_args(tmp_path, tiny_data_dir, "--ckpt_path", str(old), "--trainer.logger", "false")
+    )
+    assert any(key.startswith("test/ers_vision/") for key in metrics)
 
 
 def test_without_max_time_the_schedule_stays_as_configured(tiny_data_dir, tmp_path):
