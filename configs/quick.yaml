@@ -82,10 +82,11 @@ model:
         motor: [VS, PF, PM, PS]  # ERS on proprioception: its own pathway and V_S...
       start_layers:              # ...but V_S only once the window has left t = 0, where V_S starts
         motor: [PF, PM, PS]      # neutral and picks the primitive up from P_S, as trained
-      subspace:                  # ERS on proprioception moves V_S only along the 32 principal directions
-        motor: {VS: 32}          # of V_S in the training primitives' closed-loop runs, not unit by unit
+      subspace:                  # ERS on proprioception moves V_S, P_M and P_S only along their 32, 8 and 6
+        motor: {VS: 32, PM: 8, PS: 6}   # leading principal directions in the training primitives' closed-loop
+                                 # runs, not unit by unit (P_M and P_S since December 17, last; P_F stays free)
       subspace_scale: 2.0        # an Adam step of lr moves 2 lr standard deviations along a direction
-      subspace_prior: 1.0        # and a penalty pulls V_S towards the nearest of those training states
+      subspace_prior: 1.0        # and a penalty pulls each towards the nearest of its training states
     test_steps: null                             # every step of the 4 ERS test sequences
     recognition_layers:          # each modality's conditions are recognised on their pathway (docs/results.md)
       vision: [VS, PS]           # the slow layers
