@@ -105,7 +105,7 @@ class TimeBudgetSchedule(L.Callback):
             self._teacher_forcing_epochs = getattr(pl_module, "teacher_forcing_epochs", None)
             self._t_max = [config.scheduler.T_max for config in trainer.lr_scheduler_configs]
         elif not hasattr(self, "_t_max"):  # a checkpoint from before configured_T_max was kept: the restored
-            # cosine is the configured one scaled by planned / max_epochs (or the configured one, unplanned)
+            # cosine is the configured one scaled by planned / max_epochs, to within rounding (unplanned: itself)
             scale = self._max_epochs / self.planned if self.planned else 1.0
             self._t_max = [round(config.scheduler.T_max * scale) for config in trainer.lr_scheduler_configs]
         if self.planned is not None:  # resumed: go on with the checkpoint's plan

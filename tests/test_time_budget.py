@@ -113,7 +113,7 @@ def test_a_resumed_run_goes_on_with_the_checkpoints_plan(budget_run, tiny_data_d
 
 
 def test_a_checkpoint_of_an_earlier_version_resumes_and_tests(budget_run, tiny_data_dir, tmp_path):
-    """A state written before ``configured_T_max`` was kept (main until December 17) still loads."""
+    """A state written before ``configured_T_max`` was kept (main at 7e51589, run C's) still loads."""
     tmp, cli = budget_run
     planned = the(TimeBudgetSchedule, cli.trainer).planned
     ckpt = torch.load(next((tmp / "runs").rglob("last.ckpt")), weights_only=False)
