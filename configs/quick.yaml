@@ -84,7 +84,8 @@ model:
         motor: [PF, PM, PS]      # neutral and picks the primitive up from P_S, as trained
       subspace:                  # ERS on proprioception moves V_S, P_M and P_S only along their 32, 8 and 6
         motor: {VS: 32, PM: 8, PS: 6}   # leading principal directions in the training primitives' closed-loop
-                                 # runs, not unit by unit; P_F stays free (docs/results.md, section "P_M and P_S within their training subspaces too")
+                                 # runs, not unit by unit; P_F stays free (docs/results.md, section "P_M
+                                 # and P_S within their training subspaces too")
       subspace_scale: 2.0        # an Adam step of lr moves 2 lr standard deviations along a direction
       subspace_prior: 1.0        # and a penalty pulls each towards the nearest of its training states
     test_steps: null                             # every step of the 4 ERS test sequences
