@@ -124,7 +124,8 @@ def test_a_checkpoint_of_an_earlier_version_resumes_and_tests(budget_run, tiny_d
         budget_args(tmp_path, tiny_data_dir, "--ckpt_path", str(old), max_time="00:00:01:00")
     )
     assert again.trainer.current_epoch == planned
-    assert the(TimeBudgetSchedule, again.trainer)._t_max == [2000]  # the configured cosine, rebuilt from the plan
+    # the configured cosine, rebuilt from the plan, is what the resumed run keeps in its own checkpoints
+    assert the(TimeBudgetSchedule, again.trainer).state_dict()["configured_T_max"] == [2000]
     metrics = load_script("test").main(
         budget_args(tmp_path, tiny_data_dir, "--ckpt_path", str(old), "--trainer.logger", "false")
     )
