@@ -166,10 +166,9 @@ class TimeBudgetSchedule(L.Callback):
         return state
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        # .get: checkpoints of earlier versions of this callback lack some keys (testing one must not fail)
-        self.planned, self.teacher_forcing_epochs = state_dict.get("planned"), state_dict.get("teacher_forcing_epochs")
+        self.planned, self.teacher_forcing_epochs = state_dict["planned"], state_dict["teacher_forcing_epochs"]
         if "max_epochs" in state_dict:
             self._max_epochs = state_dict["max_epochs"]
-            self._teacher_forcing_epochs = state_dict.get("configured_teacher_forcing_epochs")
-            if "configured_T_max" in state_dict:
+            self._teacher_forcing_epochs = state_dict["configured_teacher_forcing_epochs"]
+            if "configured_T_max" in state_dict:  # missing before commit 82d9781: on_train_start rebuilds it
                 self._t_max = state_dict["configured_T_max"]
