@@ -43,7 +43,7 @@ def build() -> ctypes.CDLL:
     subprocess.run(cmd, check=True)
     lib = ctypes.CDLL(str(out))
     p, i = ctypes.c_void_p, ctypes.c_int
-    lib.conv_s1_nhwc.argtypes = [p, p, p, p] + [i] * 8
+    lib.conv_s1_nhwc.argtypes = [p, p, p, p] + [i] * 7
     return lib
 
 
@@ -64,7 +64,7 @@ def time_shape(lib: ctypes.CDLL, co: int, ci: int, m: int, ho: int, wo: int, b: 
     ptrs = (xn.data_ptr(), wp.data_ptr(), bias.data_ptr(), out.data_ptr())
 
     def direct() -> None:
-        assert lib.conv_s1_nhwc(*ptrs, b, ho + m - 1, wo + m - 1, ci, co, m, m, 0) == 0
+        assert lib.conv_s1_nhwc(*ptrs, b, ho + m - 1, wo + m - 1, ci, co, m, m) == 0
 
     direct()
     err = (out.permute(0, 3, 1, 2) - F.conv2d(x, w, bias)).abs().max().item()
