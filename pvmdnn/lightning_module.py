@@ -40,6 +40,11 @@ AID_PATHWAYS = ("both", "visual", "proprioceptive")  # which pathway the trainin
 AIDS = ("intention_dropout", "pathway_reset", "fast_reset", "pathway_swap", "sequence_chain")  # aid_pathways keys
 
 
+def _matches(key: str, name: str) -> bool:
+    """Whether an ``lr_scales`` key names parameter ``name`` or a module above it (``network.visual``)."""
+    return name == key or name.startswith(key + ".")
+
+
 def _norm(value: Any) -> Any:
     """Comparable form of a size hyperparameter (dataclasses, tuples and lists alike)."""
     if hasattr(value, "__dataclass_fields__"):
@@ -148,11 +153,13 @@ class PVMDNNModule(L.LightningModule):
             flat tails, where a layer no longer responds to its inputs (the lateral V_S → P_S drive was found to
             push P_S to |u| ≈ 50, one saturated state for every primitive, which neither the lateral kernels nor
             ERS can move). Logged as ``train/slow_state_penalty``. The paper: 0 (the default).
-        lr_scales: Learning-rate multipliers of single parameters, by name (e.g. ``{network.k_v2p: 0.027}``):
-            they get their own optimizer parameter group at ``scale`` × the optimizer's lr (a schedule scales
-            every group alike). With Adam each weight moves by about lr per step whatever its fan-in, so the
-            summed drive of the V_S → P_S kernel (1404 inputs per P_S unit) can grow about 1404 / 20 times
-            faster than that of P_M → P_S; a scale of 1/√1404 ≈ 0.027 evens that out. The paper: none.
+        lr_scales: Learning-rate multipliers by parameter name or module prefix (e.g. ``{network.k_v2p: 0.027}``,
+            or ``{network.visual: 1.43}`` for every parameter under ``network.visual.``): each key's parameters
+            get their own optimizer parameter group at ``scale`` × the optimizer's lr (a schedule scales every
+            group alike); a parameter that several keys match takes the longest one's scale. With Adam each
+            weight moves by about lr per step whatever its fan-in, so the summed drive of the V_S → P_S kernel
+            (1404 inputs per P_S unit) can grow about 1404 / 20 times faster than that of P_M → P_S; a scale
+            of 1/√1404 ≈ 0.027 evens that out. The paper: none.
         motor_weight: w_P of the training loss (the paper: 1). E_V sums 3072 pixels per step and E_P
             20 softmax units, so with w_P = 1 the vision error dominates every shared weight,
             including the P pathway's through the P_S → V_S lateral kernel.
@@ -261,10 +268,13 @@ class PVMDNNModule(L.LightningModule):
         )
         self.pathway_swap = float(pathway_swap)
         self.sequence_chain = float(sequence_chain)
-        names = dict(self.named_parameters())
+        names = [n for n, _ in self.named_parameters()]
         for name, scale in (lr_scales or {}).items():
-            if name not in names:
-                raise ValueError(f"model.lr_scales: no parameter named {name!r}; expected one of e.g. network.k_v2p")
+            if not any(_matches(name, n) for n in names):
+                raise ValueError(
+                    f"model.lr_scales: no parameter named {name!r} nor under it; expected a parameter name or "
+                    "module prefix, e.g. network.k_v2p or network.visual"
+                )
             if not (scale > 0 and scale < float("inf")):
                 raise ValueError(f"model.lr_scales.{name} must be a finite number > 0, got {scale}")
         self.lr_scales = {k: float(v) for k, v in (lr_scales or {}).items()}
@@ -621,9 +631,12 @@ class PVMDNNModule(L.LightningModule):
 
     def configure_optimizers(self) -> torch.optim.Optimizer | dict[str, Any]:
         if self.lr_scales:
-            named = dict(self.named_parameters())
-            groups = [{"params": [p for k, p in named.items() if k not in self.lr_scales]}]
-            groups += [{"params": [named[k]], "lr_scale": s} for k, s in self.lr_scales.items()]
+            by_key: dict[str | None, list[torch.nn.Parameter]] = {None: [], **{k: [] for k in self.lr_scales}}
+            for name, p in self.named_parameters():
+                keys = [k for k in self.lr_scales if _matches(k, name)]
+                by_key[max(keys, key=len) if keys else None].append(p)
+            groups = [{"params": by_key[None]}]
+            groups += [{"params": by_key[k], "lr_scale": s} for k, s in self.lr_scales.items() if by_key[k]]
             optimizer = self.optimizer_factory(groups)
             for group in optimizer.param_groups:  # the factory set every group's lr; scale the chosen ones
                 group["lr"] = group["lr"] * group.get("lr_scale", 1.0)

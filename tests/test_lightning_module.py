@@ -318,7 +318,24 @@ def test_lr_scales_give_a_parameter_its_own_learning_rate_under_the_schedule():
     assert lateral["lr"] == pytest.approx(0.0005) and rest["lr"] == pytest.approx(0.005)
 
 
-@pytest.mark.parametrize("scales", [{"network.nope": 0.1}, {"network.k_v2p": 0.0}])
+def test_lr_scales_take_a_module_prefix_and_the_longest_key_wins():
+    module = make_module(lr_scales={"network.visual": 2.0, "network.visual.k_out": 0.5, "network.initial_states.VS": 3})
+    module.optimizer_factory = partial(torch.optim.Adam, lr=0.01)
+    opt = module.configure_optimizers()
+    rest, visual, k_out, vs0 = opt.param_groups
+    net = module.network
+    named_visual = {id(p) for n, p in net.visual.named_parameters() if n != "k_out"}
+    assert {id(p) for p in visual["params"]} == named_visual and visual["lr"] == pytest.approx(0.02)
+    assert k_out["params"] == [net.visual.k_out] and k_out["lr"] == pytest.approx(0.005)
+    assert vs0["params"] == [net.initial_states["VS"]] and vs0["lr"] == pytest.approx(0.03)
+    assert rest["lr"] == pytest.approx(0.01)
+    in_rest = {id(p) for p in rest["params"]}
+    assert not in_rest & named_visual and id(net.proprio.w_in) in in_rest
+    assert id(net.initial_states["VF"]) in in_rest  # "network.visual" is no prefix of network.initial_states.VF
+    assert sum(len(g["params"]) for g in opt.param_groups) == len(list(module.parameters()))
+
+
+@pytest.mark.parametrize("scales", [{"network.nope": 0.1}, {"network.k_v2p": 0.0}, {"network.vis": 2.0}])
 def test_lr_scales_are_checked(scales):
     with pytest.raises(ValueError, match="model.lr_scales"):
         make_module(lr_scales=scales)
