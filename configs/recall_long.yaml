@@ -24,6 +24,8 @@ model:
       class_path: torch.optim.lr_scheduler.CosineAnnealingLR
       init_args: {T_max: 3600, eta_min: 0.0001}
     teacher_forcing_epochs: 1800
+    lr_scales: null              # one lr for every parameter, as documented (quick.yaml's faster visual
+                                 # pathway came later)
     pathway_reset: 0.3           # another 30% of the sequences: the visual pathway reset to neutral mid-sequence,
     aid_pathways: {pathway_swap: proprioceptive, pathway_reset: visual}   # so it must follow P_S back
     ers:                         # W = 30 (the paper's), 10 iterations (make fit's)

@@ -109,7 +109,8 @@ def test_the_long_recall_overlay_is_recall_vision_four_times_longer_with_visual_
         "motor": ["VS", "PF", "PM", "PS"],
     }
     assert {k: list(v) for k, v in model.ers.start_layers.items()} == {"motor": ["PF", "PM", "PS"]}
-    changed = {"lr_scheduler", "teacher_forcing_epochs", "pathway_reset", "aid_pathways", "ers"}
+    changed = {"lr_scheduler", "teacher_forcing_epochs", "pathway_reset", "aid_pathways", "ers", "lr_scales"}
+    assert model.lr_scales is None  # one learning rate, as C-long was trained
     for key in set(vars(ref)) - changed:
         assert model[key] == ref[key], key
     assert cli.data == base.data and cli.seed_everything == base.seed_everything
@@ -154,10 +155,14 @@ def test_quick_yaml_is_quick_dec16_with_the_recall_from_vision_recipe():
         "motor": ["VS", "PF", "PM", "PS"],
     }
     assert {k: list(v) for k, v in model.ers.start_layers.items()} == {"motor": ["PF", "PM", "PS"]}
-    # the training is recall_vision.yaml's exactly; only trainer.test's ERS, the time cap, the schedule's fit
-    # into it (TimeBudgetSchedule, since December 17) and the run's name differ
+    # the training is recall_vision.yaml's but for the visual pathway's learning rate (lr_scales, since December
+    # 17); trainer.test's ERS, the time cap, the schedule's fit into it (TimeBudgetSchedule) and the run's name
     differ = ("config", "model.init_args.ers", "trainer.max_time", "trainer.logger.init_args.name", "trainer.callbacks")
-    assert without(quick, *differ) == without(stacked, *differ)
+    lr = "model.init_args.lr_scales"
+    assert without(quick, *differ, lr) == without(stacked, *differ, lr)
+    visual = {"network.visual", "network.initial_states.VF", "network.initial_states.VM", "network.initial_states.VS"}
+    assert dict(model.lr_scales) == dict.fromkeys(visual, 1.43) and stacked.model.init_args.lr_scales is None
+    assert model.optimizer.init_args.lr * 1.43 == pytest.approx(0.005, rel=1e-3)  # "batches of 4, lr 0.005"
     budget = [c for c in quick.trainer.callbacks if c.class_path == "callbacks.TimeBudgetSchedule"]
     others = [c for c in quick.trainer.callbacks if c not in budget]
     assert len(budget) == 1 and [c.class_path for c in others] == [c.class_path for c in stacked.trainer.callbacks]
