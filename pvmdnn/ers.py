@@ -46,6 +46,9 @@ Design choices (documented deviations / specifics):
   (:class:`StateSubspace`), Adam updating the coordinates along them instead of the units:
   U_s = U_s^warm + Σ_j z_j scale σ_j e_j; ``ERSConfig.subspace_prior`` adds a penalty pulling U_s
   towards the nearest of those training states.
+* Optional, not in the paper (``ERSConfig.start_intentions``): the windows at the sequence start
+  can start from a softmax-weighted mean of the learned intentions (the training sequences'
+  initial states) instead of the neutral u = 0, the weights' logits optimised with U_0.
 * Losses are summed over the batch and Adam is element-wise, so batch elements are
   independent: a batch gives the same result as running its elements one by one (up to
   floating-point summation order), and several conditions can run in one batch via
@@ -174,6 +177,22 @@ class ERSConfig:
             variance. The subspace keeps U_s within the span of those states; the penalty pulls
             it towards the states themselves, a primitive at one of its phases. 0 (default): none.
             Needs ``subspace``.
+        start_intentions: Whether the windows at the sequence start (s = 0, t <= W) start from
+            a weighted mean of the learned intentions, the N training sequences' initial states
+            U_0^(i) of every layer:
+
+                U_0 = U_0^free + Σ_{i<N} π_i U_0^(i),   π = softmax(α),
+
+            with the logits α ∈ R^N optimised by the same Adam (from α = 0: the mean intention)
+            and U_0^free the neutral start u = 0 that ``start_layers`` move as before. Every
+            layer follows the same π, so the observed modality's error chooses the intention of
+            both pathways: under ERS on proprioception the joints choose V_S's intention too,
+            which they pin down far less directly through the lateral kernels. All training
+            sequences start from the home posture, as a test sequence does, so the learned
+            intentions are the starts ERS can expect there. Once the window slides (s > 0) ERS
+            carries on from the optimised trajectory as without the option. Either one value for
+            every condition or a mapping modality -> value (``{motor: true}``; a modality left
+            out: false). Not in the paper; default ``False``.
     """
 
     window: int = 30
@@ -192,6 +211,7 @@ class ERSConfig:
     subspace: dict[str, int] | dict[str, dict[str, int]] | None = None
     subspace_scale: float = 1.0
     subspace_prior: float = 0.0
+    start_intentions: bool | dict[str, bool] = False
 
     def __post_init__(self) -> None:
         self.window = _integer_at_least("ers.window (W)", self.window, 1)
@@ -238,6 +258,7 @@ class ERSConfig:
                 f"ers.subspace_prior ({self.subspace_prior}) pulls the layers of ers.subspace towards their training "
                 "states, but ers.subspace names none; set ers.subspace (e.g. {motor: {VS: 32}}) or subspace_prior: 0"
             )
+        self.start_intentions = self._per_modality("ers.start_intentions", self.start_intentions, self._flag)
         if self.unobserved_first_input not in ("prediction", "observation"):
             raise ValueError(
                 f"ers.unobserved_first_input must be 'prediction' or 'observation', got {self.unobserved_first_input!r}"
@@ -252,6 +273,12 @@ class ERSConfig:
         if bad:
             raise ValueError(f"{key}: unknown modalities {bad}; expected some of {MODALITIES}")
         return {m: check(f"{key}.{m}", x) for m, x in value.items()}
+
+    @staticmethod
+    def _flag(key: str, value: object) -> bool:
+        if not isinstance(value, bool):
+            raise ValueError(f"{key} must be true or false, got {value!r}")
+        return value
 
     @staticmethod
     def _start(key: str, value: object) -> str:
@@ -316,6 +343,12 @@ class ERSConfig:
         if isinstance(self.start_layers, dict):
             return self.start_layers.get(modality, self.layers_for(modality))
         return self.start_layers
+
+    def start_intentions_for(self, modality: str) -> bool:
+        """Whether ``modality``'s condition starts from the learned intentions (``start_intentions``)."""
+        if isinstance(self.start_intentions, dict):
+            return self.start_intentions.get(modality, False)
+        return self.start_intentions
 
     def start_for(self, modality: str) -> str:
         """``"carry"`` or ``"neutral"``: where ``modality``'s condition starts the layers it does not optimise."""
@@ -482,6 +515,26 @@ class SubspaceCoordinates:
     variance: Tensor | None = None
 
 
+@dataclass
+class IntentionMixture:
+    """What ERS optimises to start from the learned intentions (``ERSConfig.start_intentions``).
+
+    Attributes:
+        logits: Leaf logits α of the weights π = softmax(α), (B, N); zero (equal weights) at first.
+        inside: Whether element b uses them, (B, 1) bool.
+        intentions: layer -> the N learned initial states U_0^(i), flattened, (N, D).
+    """
+
+    logits: Tensor
+    inside: Tensor
+    intentions: dict[str, Tensor]
+
+    def add_to(self, u: dict[str, Tensor]) -> dict[str, Tensor]:
+        """U_0 + Σ_i π_i U_0^(i) for the elements that use the weights; the others unchanged."""
+        pi = torch.where(self.inside, torch.softmax(self.logits, -1), 0.0)  # (B, N)
+        return {k: x + (pi @ self.intentions[k]).view_as(x) for k, x in u.items()}
+
+
 ProgressFn = Callable[[int, int, Tensor], None]
 
 
@@ -644,17 +697,33 @@ class ErrorRegression:
             out[k] = SubspaceCoordinates(z, inside, columns, directions, states, variance)
         return out
 
+    def intention_mixture(self, w: Tensor, params: dict[str, Tensor]) -> IntentionMixture | None:
+        """The weights over the learned intentions if some element's condition starts from them, else ``None``."""
+        flags = [self.config.start_intentions_for(m) for m in self.condition_names(w)]
+        if not any(flags):
+            return None
+        net = self.network
+        ref = next(iter(params.values()))
+        with torch.no_grad():
+            learned = net.learned_initial_internal(torch.arange(net.num_sequences, device=ref.device))
+        intentions = {k: learned[k].detach().to(ref).flatten(1) for k in params}  # (N, D)
+        logits = ref.new_zeros(ref.shape[0], net.num_sequences).requires_grad_(True)  # (B, N)
+        inside = torch.tensor(flags, device=ref.device).view(-1, 1)
+        return IntentionMixture(logits, inside, intentions)
+
     @staticmethod
     def _start_states(
-        params: dict[str, Tensor], base: dict[str, Tensor], coords: dict[str, SubspaceCoordinates]
+        params: dict[str, Tensor],
+        base: dict[str, Tensor],
+        coords: dict[str, SubspaceCoordinates],
+        mixture: IntentionMixture | None = None,
     ) -> dict[str, Tensor]:
-        """U_s: the leaf states, and U_s^warm + z Dᵀ for the elements that move a layer within its subspace."""
-        if not coords:
-            return params
+        """U_s: the leaf states, U_s^warm + z Dᵀ for the elements that move a layer within its subspace,
+        plus Σ_i π_i U_0^(i) where a window at the sequence start draws on the learned intentions."""
         u = dict(params)
         for k, c in coords.items():
             u[k] = torch.where(c.inside, base[k] + (c.z @ c.directions.t()).view_as(base[k]), params[k])
-        return u
+        return u if mixture is None else mixture.add_to(u)
 
     @staticmethod
     def nearest_state_penalty(u: dict[str, Tensor], coords: dict[str, SubspaceCoordinates]) -> Tensor:
@@ -754,6 +823,7 @@ class ErrorRegression:
         step: int = -1,
         grad_masks: dict[str, Tensor] | None = None,
         coords: dict[str, SubspaceCoordinates] | None = None,
+        mixture: IntentionMixture | None = None,
     ) -> Tensor:
         """``config.iterations`` Adam updates of the window's initial states U_s (in place).
 
@@ -771,6 +841,9 @@ class ErrorRegression:
                 optimise that layer get a zero gradient (and so, from zero moments, no Adam step).
             coords: layer -> :class:`SubspaceCoordinates` (owned by ``optimizer`` too) for the layers
                 moved within their subspace; their result is folded into ``params`` and z reset to 0.
+            mixture: The weights over the learned intentions (owned by ``optimizer`` too), for a
+                window at the sequence start (``ERSConfig.start_intentions``); they stay apart from
+                ``params``, which hold U_0^free.
 
         Returns:
             The window error E before the first update, (B,).
@@ -782,7 +855,7 @@ class ErrorRegression:
         base = {k: params[k].detach().clone() for k in coords}  # U_s^warm
         for i in range(cfg.iterations):
             optimizer.zero_grad(set_to_none=True)
-            u = self._start_states(params, base, coords)
+            u = self._start_states(params, base, coords, mixture)
             r = net.rollout(self._window_state(u, start), n, "closed", vision_in, motor_in)
             e = self._window_error(r, n, target_v, target_m, w)
             if i == 0:
@@ -826,6 +899,7 @@ class ErrorRegression:
             k: x.detach().clone().requires_grad_(k in optimised) for k, x in net.neutral_initial_internal(batch).items()
         }
         coords = self.subspace_coordinates(w, params)  # layers moved within their subspace (ERSConfig.subspace)
+        mixture = self.intention_mixture(w, params)  # weights over the learned intentions at s = 0, or None
         grad_masks = self.layer_masks(w, params)  # windows that slide (s > 0)
         start_masks = self.layer_masks(w, params, at_start=True)  # windows at the sequence start (s = 0)
         # Layers restarted from neutral at every window start (ERSConfig.unoptimised_start): (B, 1, ...) 0/1 to keep.
@@ -856,6 +930,8 @@ class ErrorRegression:
                 start = s
             if optimizer is None or not cfg.keep_moments:
                 leaves = [params[k] for k in optimised] + [c.z for c in coords.values()]
+                if mixture is not None and s == 0:
+                    leaves.append(mixture.logits)
                 optimizer = torch.optim.Adam(leaves, lr=cfg.lr, betas=cfg.betas)
             v_in, m_in = first_v.unsqueeze(1), first_m.unsqueeze(1)  # (B, 1, H, W), (B, 1, D, S)
             target_v, target_m = vision[:, s + 1 : t + 1], motor[:, s + 1 : t + 1]  # frames s+1..t
@@ -864,11 +940,23 @@ class ErrorRegression:
             if n > 0:
                 masks = start_masks if s == 0 else grad_masks
                 err0[:, t] = self.optimise_window(
-                    params, optimizer, s, v_in, m_in, clean_v, clean_m, w, t, grad_masks=masks, coords=coords
+                    params,
+                    optimizer,
+                    s,
+                    v_in,
+                    m_in,
+                    clean_v,
+                    clean_m,
+                    w,
+                    t,
+                    grad_masks=masks,
+                    coords=coords,
+                    mixture=mixture if s == 0 else None,
                 )
             with torch.no_grad():
                 # The optimised window, continued one step: output n predicts frame t+1.
-                r = net.rollout(self._window_state(params, s), n + 1, "closed", v_in, m_in, record="all")
+                u_s = mixture.add_to(params) if mixture is not None and s == 0 else params  # U_s in full
+                r = net.rollout(self._window_state(u_s, s), n + 1, "closed", v_in, m_in, record="all")
                 if n > 0:
                     err[:, t] = self._window_error(r, n, clean_v, clean_m, w)
                     window = Rollout(r.vision[:, :n], r.motor[:, :n], r.motor_log[:, :n])
@@ -921,7 +1009,7 @@ class ErrorRegression:
             window_start=torch.tensor(
                 [max(0, t - big_w) for t in range(steps)], dtype=torch.long, device=vision.device
             ),
-            final_window_initial={k: p.detach().clone() for k, p in params.items()},
+            final_window_initial={k: p.detach().clone() for k, p in u_s.items()},
         )
 
 

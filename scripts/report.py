@@ -405,6 +405,7 @@ def main(argv: list[str] | None = None) -> dict:
         "subspace": config.subspace,
         "subspace_scale": config.subspace_scale,
         "subspace_prior": config.subspace_prior,
+        "start_intentions": config.start_intentions,
         "steps": opts.steps,
         "seconds": time.perf_counter() - start,
         "test_sequences": int(test["vision"].shape[0]),

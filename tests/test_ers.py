@@ -269,6 +269,9 @@ def test_entrainment_uses_only_the_named_modality(trained, modality, external, c
         ({"subspace": {"VS": 4}, "subspace_prior": math.inf}, "subspace_prior"),
         ({"subspace_prior": 1.0}, "subspace_prior"),  # a pull towards training states needs the subspace
         ({"subspace": {}, "subspace_prior": 1.0}, "subspace_prior"),
+        ({"start_intentions": "yes"}, "start_intentions"),
+        ({"start_intentions": {"touch": True}}, "start_intentions"),
+        ({"start_intentions": {"motor": 1}}, "start_intentions.motor"),
     ],
 )
 def test_config_validation(kwargs, key):
@@ -577,3 +580,50 @@ def test_subspace_prior_pulls_the_window_start_towards_the_training_states(train
     # The penalty needs the training states themselves, not only their directions.
     with pytest.raises(ValueError, match="training states"):
         ErrorRegression(net, dataclasses.replace(config, subspace_prior=1.0), StateSubspace(sub.directions))
+
+
+def test_start_intentions_start_the_unoptimised_layers_in_the_span_of_the_learned_intentions(trained):
+    net, vision, motor = trained
+    w = 4
+    plain = small_config(window=w, iterations=10, modality="motor", layers={"motor": ("PF", "PM", "PS")})
+    mixed = dataclasses.replace(plain, start_intentions={"motor": True})
+    ref = ErrorRegression(net, plain).run(vision[1:2], motor[1:2], steps=w)
+    res = ErrorRegression(net, mixed).run(vision[1:2], motor[1:2], steps=w)
+    # The visual layers, which the motor condition does not optimise, start neutral without the option...
+    assert all(float(ref.final_window_initial[k].abs().max()) == 0.0 for k in ("VF", "VM", "VS"))
+    # ...and with it from a weighted mean Σ_i π_i U_0^(i) of the learned intentions, one π for all three.
+    learned = net.learned_initial_internal(torch.arange(N_SEQ))
+    basis = torch.cat([learned[k].detach().flatten(1) for k in ("VF", "VM", "VS")], 1)  # (N, D)
+    got = torch.cat([res.final_window_initial[k].flatten(1) for k in ("VF", "VM", "VS")], 1)  # (1, D)
+    assert float(got.abs().max()) > 1e-3
+    pi = torch.linalg.lstsq(basis.t().double(), got.t().double()).solution  # (N, 1)
+    torch.testing.assert_close((basis.t().double() @ pi).t(), got.double(), rtol=1e-5, atol=1e-5)
+    # Softmax weights: positive, and summing to 1 with the weight on the network's fourth initial state,
+    # which the fixture never trained (it stays at zero, so only the three trained ones show here).
+    assert net.num_sequences == N_SEQ + 1
+    assert (pi > 0).all() and 0.5 < float(pi.sum()) < 1.0
+    assert float(pi.max() - pi.min()) > 1e-3  # moved from the equal weights it starts with
+    # The option changes the start windows only: once the window slides, both carry on from a trajectory.
+    assert not torch.allclose(res.vision, ref.vision)
+
+
+def test_start_intentions_recall_the_unobserved_modality_of_a_training_sequence(trained):
+    """Observing only a training sequence's joints, the intentions bring its frames back within the first window."""
+    net, vision, motor = trained
+    w = LENGTH - 1
+    config = small_config(window=w, iterations=10, modality="motor", layers={"motor": ("PF", "PM", "PS")})
+    errors = {}
+    for flag in (False, True):
+        res = ErrorRegression(net, dataclasses.replace(config, start_intentions=flag)).run(vision, motor, steps=w)
+        errors[flag] = float(res.vision_error[:, 1:].mean())  # frames 2..W, never observed
+    assert errors[True] < 0.7 * errors[False]
+
+
+def test_start_intentions_leave_the_other_conditions_of_a_batch_alone(trained):
+    net, vision, motor = trained
+    config = small_config(window=3, start_intentions={"motor": True})
+    both = ErrorRegression(net, config).run(vision[:2], motor[:2], steps=6, modality=["vision", "motor"])
+    alone = ErrorRegression(net, small_config(window=3)).run(vision[:1], motor[:1], steps=6, modality="vision")
+    torch.testing.assert_close(both.vision[:1], alone.vision, rtol=1e-5, atol=1e-6)
+    motor_alone = ErrorRegression(net, config).run(vision[1:2], motor[1:2], steps=6, modality="motor")
+    torch.testing.assert_close(both.vision[1:], motor_alone.vision, rtol=1e-5, atol=1e-6)

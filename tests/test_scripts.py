@@ -87,6 +87,8 @@ def test_ers_script_passes_layers_and_start_layers(run_dir, tmp_path):
     assert pulled["vision_mse"] != sub["vision_mse"]  # and pulled towards the nearest of those states
     with pytest.raises(ValueError, match="subspace_prior"):
         run("--subspace_prior", "1")  # without a subspace
+    intended = run("--layers", "VS", "PF", "PM", "PS", "--start_layers", "PF", "PM", "PS", "--start_intentions")
+    assert intended["vision_mse"] != held["vision_mse"]  # the first windows start from the learned intentions
     with pytest.raises(SystemExit, match="LAYER:K"):
         run("--subspace", "VS")
     with pytest.raises(ValueError, match="ers.subspace"):
