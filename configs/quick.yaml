@@ -93,6 +93,9 @@ model:
                                  # and P_S within their training subspaces too")
       subspace_scale: 2.0        # an Adam step of lr moves 2 lr standard deviations along a direction
       subspace_prior: 1.0        # and a penalty pulls each towards the nearest of its training states
+      start_intentions: true     # the first W steps start from a softmax-weighted mean of the 16 learned
+                                 # intentions, not from u = 0 (docs/results.md, section "Starting ERS from
+                                 # the learned intentions")
     test_steps: null                             # every step of the 4 ERS test sequences
     recognition_layers:          # each modality's conditions are recognised on their pathway (docs/results.md)
       vision: [VS, PS]           # the slow layers

@@ -37,3 +37,4 @@ model:
       subspace: null                                            # unit by unit, as documented, not in
       subspace_scale: 1.0                                       # quick.yaml's subspace
       subspace_prior: 0.0
+      start_intentions: false                                   # from u = 0, as documented

@@ -109,6 +109,7 @@ def test_the_long_recall_overlay_is_recall_vision_four_times_longer_with_visual_
         "motor": ["VS", "PF", "PM", "PS"],
     }
     assert {k: list(v) for k, v in model.ers.start_layers.items()} == {"motor": ["PF", "PM", "PS"]}
+    assert model.ers.start_intentions is False and ref.ers.start_intentions is True  # C-long's ERS starts neutral
     changed = {"lr_scheduler", "teacher_forcing_epochs", "pathway_reset", "aid_pathways", "ers", "lr_scales"}
     assert model.lr_scales is None  # one learning rate, as C-long was trained
     for key in set(vars(ref)) - changed:
@@ -155,6 +156,7 @@ def test_quick_yaml_is_quick_dec16_with_the_recall_from_vision_recipe():
         "motor": ["VS", "PF", "PM", "PS"],
     }
     assert {k: list(v) for k, v in model.ers.start_layers.items()} == {"motor": ["PF", "PM", "PS"]}
+    assert model.ers.start_intentions is True  # both conditions start from the learned intentions
     # the training is recall_vision.yaml's but for the visual pathway's learning rate (lr_scales, since December
     # 17); trainer.test's ERS, the time cap, the schedule's fit into it (TimeBudgetSchedule) and the run's name
     # differ too
