@@ -75,9 +75,9 @@ model:
     slow_state_penalty: 0.01     # keeps P_S out of the tanh's flat tails (it saturates without it)
     lr_scales:                   # the visual pathway learns at 1.43 × 0.0035 = 0.005: better frames in the
       network.visual: 1.43       # epochs a slow hour gives, where lr 0.005 for every parameter unsettled the
-      network.initial_states.VF: 1.43   # proprioceptive pathway (docs/results.md, section "A faster
-      network.initial_states.VM: 1.43   # visual pathway")
-      network.initial_states.VS: 1.43
+                                 # proprioceptive pathway (docs/results.md, section "A faster visual pathway")
+      network.initial_states: 1.43   # and so do all six layers' initial states: P_S's separate the gesture
+                                     # types again (section "Starting ERS from the learned intentions")
     ers:                         # W = 25, 10 iterations: cheaper than the paper's W = 30 / 50 iterations
       window: 25                 # (20 until December 17: 25 recalls the frames from the joints a little better)
       iterations: 10

@@ -163,8 +163,8 @@ def test_quick_yaml_is_quick_dec16_with_the_recall_from_vision_recipe():
     differ = ("config", "model.init_args.ers", "trainer.max_time", "trainer.logger.init_args.name", "trainer.callbacks")
     lr = "model.init_args.lr_scales"
     assert without(quick, *differ, lr) == without(stacked, *differ, lr)
-    visual = {"network.visual", "network.initial_states.VF", "network.initial_states.VM", "network.initial_states.VS"}
-    assert dict(model.lr_scales) == dict.fromkeys(visual, 1.43) and stacked.model.init_args.lr_scales is None
+    faster = {"network.visual", "network.initial_states"}  # the visual pathway and every initial state
+    assert dict(model.lr_scales) == dict.fromkeys(faster, 1.43) and stacked.model.init_args.lr_scales is None
     assert model.optimizer.init_args.lr * 1.43 == pytest.approx(0.005, rel=1e-3)  # "batches of 4, lr 0.005"
     budget = [c for c in quick.trainer.callbacks if c.class_path == "callbacks.TimeBudgetSchedule"]
     others = [c for c in quick.trainer.callbacks if c not in budget]
