@@ -704,8 +704,7 @@ class ErrorRegression:
             return None
         net = self.network
         ref = next(iter(params.values()))
-        with torch.no_grad():
-            learned = net.learned_initial_internal(torch.arange(net.num_sequences, device=ref.device))
+        learned = net.learned_initial_internal(torch.arange(net.num_sequences, device=ref.device))
         intentions = {k: learned[k].detach().to(ref).flatten(1) for k in params}  # (N, D)
         logits = ref.new_zeros(ref.shape[0], net.num_sequences).requires_grad_(True)  # (B, N)
         inside = torch.tensor(flags, device=ref.device).view(-1, 1)
@@ -928,10 +927,11 @@ class ErrorRegression:
                         first_v = torch.where(observed[:, 0], first_v, prev.vision[:, 0])
                         first_m = torch.where(observed[:, 1], first_m, prev.motor[:, 0])
                 start = s
+            start_mixture = mixture if s == 0 else None  # the intentions serve the sequence-start windows only
             if optimizer is None or not cfg.keep_moments:
                 leaves = [params[k] for k in optimised] + [c.z for c in coords.values()]
-                if mixture is not None and s == 0:
-                    leaves.append(mixture.logits)
+                if start_mixture is not None:
+                    leaves.append(start_mixture.logits)
                 optimizer = torch.optim.Adam(leaves, lr=cfg.lr, betas=cfg.betas)
             v_in, m_in = first_v.unsqueeze(1), first_m.unsqueeze(1)  # (B, 1, H, W), (B, 1, D, S)
             target_v, target_m = vision[:, s + 1 : t + 1], motor[:, s + 1 : t + 1]  # frames s+1..t
@@ -951,11 +951,11 @@ class ErrorRegression:
                     t,
                     grad_masks=masks,
                     coords=coords,
-                    mixture=mixture if s == 0 else None,
+                    mixture=start_mixture,
                 )
             with torch.no_grad():
                 # The optimised window, continued one step: output n predicts frame t+1.
-                u_s = mixture.add_to(params) if mixture is not None and s == 0 else params  # U_s in full
+                u_s = params if start_mixture is None else start_mixture.add_to(params)  # U_s in full
                 r = net.rollout(self._window_state(u_s, s), n + 1, "closed", v_in, m_in, record="all")
                 if n > 0:
                     err[:, t] = self._window_error(r, n, clean_v, clean_m, w)
