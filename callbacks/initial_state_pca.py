@@ -32,6 +32,30 @@ def initial_state_pca(states: np.ndarray, gestures: list[str]) -> dict:
     return {"points": points, "explained_variance": ratio, "silhouette": sil}
 
 
+def silhouettes_over_time(
+    initial: np.ndarray, internal: np.ndarray, gestures: list[str], steps: list[int]
+) -> dict[int, float]:
+    """The silhouette of :func:`initial_state_pca` at later steps of a generation: where the gesture type lives.
+
+    Args:
+        initial: (N, F) the learned u^0 of one layer, one row per primitive.
+        internal: (N, T, F) that layer's u^1..u^T in the closed-loop generation from them.
+        gestures: the gesture type of each primitive.
+        steps: the steps t to score (0: ``initial``; t >= 1: u^t = ``internal[:, t - 1]``); steps past T are
+            left out.
+
+    Returns:
+        t -> silhouette of the gesture types in the PC1-PC2 plane of the primitives' u^t.
+    """
+    out = {}
+    for t in steps:
+        if not 0 <= t <= internal.shape[1]:
+            continue
+        states = initial if t == 0 else internal[:, t - 1]
+        out[int(t)] = initial_state_pca(states, gestures)["silhouette"]
+    return out
+
+
 def pca_figure(result: dict, names: list[str], gestures: list[str], title: str) -> Figure:
     fig = Figure(figsize=(4.5, 4))
     ax = fig.subplots()

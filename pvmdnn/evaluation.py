@@ -232,6 +232,35 @@ def coupling_scores(
     }
 
 
+def intention_ablation(
+    network: PVMDNN, codec: SoftmaxCodec, batch: dict[str, Tensor], layers: Sequence[str] = LAYERS
+) -> dict[str, dict[str, float]]:
+    """Which layers' learned initial states carry the intention: Experiment 1 without one layer's.
+
+    For each layer k of ``layers``, closed-loop generation as in :func:`generation_scores`, but with
+    every primitive's u_k^0 replaced by the mean of the batch's u_k^0 (the other layers keep their own).
+    Where ``vision_mse`` and ``joint_rmse_deg`` hardly move, layer k's initial states do not tell the
+    primitives apart for the network: it reads the primitive from the other layers, and a PCA of those
+    initial states (Fig. 2c) shows whatever training left in directions the network does not use.
+
+    Returns:
+        layer -> ``vision_mse``, ``joint_rmse_deg`` of the generation without that layer's intentions.
+    """
+    vision, motor, joints = batch["vision"], batch["motor"], batch["joints"]
+    out = {}
+    with torch.no_grad():
+        u0 = network.learned_initial_internal(batch["idxd"])
+        for layer in layers:
+            u = dict(u0)
+            u[layer] = u0[layer].mean(0, keepdim=True).expand_as(u0[layer])  # (B, *shape), one state for all
+            r = network.imagine(u, vision[:, 0], motor[:, 0], vision.shape[1] - 1)
+            out[layer] = {
+                "vision_mse": vision_mse(r.vision, vision[:, 1:]),
+                "joint_rmse_deg": joint_rmse_deg(codec, r.motor, joints[:, 1:]),
+            }
+    return out
+
+
 def swap_recovery(
     network: PVMDNN,
     codec: SoftmaxCodec,

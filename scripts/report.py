@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import torch  # noqa: E402
 
-from callbacks.initial_state_pca import initial_state_pca, pca_figure  # noqa: E402
+from callbacks.initial_state_pca import initial_state_pca, pca_figure, silhouettes_over_time  # noqa: E402
 from pvmdnn.checkpointing import load_weights  # noqa: E402
 from pvmdnn.cli import PVMDNNCLI  # noqa: E402
 from pvmdnn.evaluation import (  # noqa: E402
@@ -39,6 +39,7 @@ from pvmdnn.evaluation import (  # noqa: E402
     ers_subspace,
     experiment2_scores,
     generation_scores,
+    intention_ablation,
     recognition_scores,
     recognition_target,
     recognition_targets,
@@ -183,6 +184,42 @@ def state_distance_lines(r: dict) -> list[str]:
     return [*lines, ""]
 
 
+def intention_lines(r: dict, e1: dict) -> list[str]:
+    """Markdown of where the intention lives: the silhouette at later steps, and Experiment 1 without a layer's u^0."""
+    lines = []
+    over = {k: v["silhouette_over_time"] for k, v in r["pca"].items() if "silhouette_over_time" in v}
+    if over:
+        steps = sorted({int(t) for v in over.values() for t in v})
+        lines += [
+            "The same silhouette for the states u^t the generation runs through (t = 0: the initial states",
+            "above): a layer whose u^0 does not separate the gesture types may take them from another layer.",
+            "",
+            "| layer | " + " | ".join(f"t = {t}" for t in steps) + " |",
+            "|---|" + "---|" * len(steps),
+            *(
+                f"| {k} | " + " | ".join(f"{v.get(t, v.get(str(t), float('nan'))):.3f}" for t in steps) + " |"
+                for k, v in over.items()
+            ),
+            "",
+        ]
+    if "intention_ablation" in r:
+        lines += [
+            "Experiment 1 with one layer's learned initial states replaced by their mean over the primitives",
+            "(`intention_ablation`): where the scores hardly move, that layer's u^0 does not tell the primitives apart",
+            "for the network, which reads the primitive from the other layers.",
+            "",
+            "| layer averaged | vision MSE | joint RMSE (deg) |",
+            "|---|---|---|",
+            f"| none | {e1['vision_mse']:.4g} | {e1['joint_rmse_deg']:.3g} |",
+            *(
+                f"| {k} | {v['vision_mse']:.4g} | {v['joint_rmse_deg']:.3g} |"
+                for k, v in r["intention_ablation"].items()
+            ),
+            "",
+        ]
+    return lines
+
+
 def write_markdown(path: Path, r: dict, argv: list[str]) -> None:
     """The report: every number below comes from ``results.json`` of the same command."""
     e1, e2, ers = r["experiment1"], r["experiment2"], r["ers"]
@@ -257,6 +294,7 @@ def write_markdown(path: Path, r: dict, argv: list[str]) -> None:
         "",
         "![PCA V_S](fig2c_pca_VS.png) ![PCA P_S](fig2c_pca_PS.png)",
         "",
+        *intention_lines(r, e1),
         "## Experiment 2: ERS vs. sensory entrainment on the ERS test sequences",
         "",
         f"{ers['test_sequences']} test sequences, W={ers['window']}, {ers['iterations']} iterations, lr {ers['lr']}, "
@@ -354,6 +392,10 @@ def main(argv: list[str] | None = None) -> dict:
         pca_figure(pca, info["names"], info["gesture"], f"initial states of {layer}").savefig(
             out / f"fig2c_pca_{layer}.png", dpi=110
         )
+        steps = [0, 1, 2, 5, 10, 20, 40, train["vision"].shape[1] - 1]
+        internal = rollout.internal[layer][: len(info["names"])].flatten(2).double().numpy()  # (N, T, F)
+        results["pca"][layer]["silhouette_over_time"] = silhouettes_over_time(states, internal, info["gesture"], steps)
+    results["intention_ablation"] = intention_ablation(net, codec, train)
 
     # ---------------------------------------------------------------- Experiment 2
     dm.setup("test")

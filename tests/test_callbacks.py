@@ -14,7 +14,7 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 
 from callbacks import ClosedLoopCheckpoint, ERSEvaluation, GenerationCheck, InitialStatePCA
 from callbacks._common import due
-from callbacks.initial_state_pca import initial_state_pca, pca_figure
+from callbacks.initial_state_pca import initial_state_pca, pca_figure, silhouettes_over_time
 
 
 def test_pca_has_one_point_per_primitive_and_scores_separated_gestures():
@@ -35,6 +35,21 @@ def test_pca_has_one_point_per_primitive_and_scores_separated_gestures():
 def test_pca_silhouette_is_nan_when_undefined():
     assert math.isnan(initial_state_pca(np.eye(3), ["left", "left", "left"])["silhouette"])
     assert initial_state_pca(np.ones((2, 5)), ["a", "b"])["points"].shape == (2, 2)
+
+
+def test_silhouettes_over_time_score_u0_then_each_later_step():
+    rng = np.random.default_rng(1)
+    gestures = ["left"] * 6 + ["right"] * 6 + ["both"] * 4
+    centres = {"left": [5, 0, 0], "right": [-5, 0, 0], "both": [0, 5, 0]}
+    separated = np.array([centres[g] for g in gestures], float)
+    noise = rng.normal(size=(16, 3))
+    # u^0 carries no gesture type; the run picks it up at u^2 and loses it again at u^3
+    internal = np.stack([noise + 0.01, separated + rng.normal(0, 0.1, (16, 3)), rng.normal(size=(16, 3))], 1)
+    sil = silhouettes_over_time(noise, internal, gestures, [0, 1, 2, 3, 40])
+    assert list(sil) == [0, 1, 2, 3]  # step 40 is past the run's 3 steps
+    assert sil[0] == pytest.approx(sil[1], abs=1e-6)  # u^1 = u^0 + a constant
+    assert sil[2] > 0.9 and sil[0] < 0.3 and sil[3] < 0.3
+    assert sil[0] == pytest.approx(initial_state_pca(noise, gestures)["silhouette"])
 
 
 def test_callbacks_skip_the_sanity_check_and_follow_their_period():

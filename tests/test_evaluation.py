@@ -15,6 +15,7 @@ from pvmdnn.evaluation import (
     coupling_scores,
     experiment2_scores,
     generation_scores,
+    intention_ablation,
     recognition_targets,
     replay_scores,
     scores_by_segment,
@@ -55,6 +56,21 @@ def test_a_neutral_pathway_only_hears_the_other_through_the_lateral_kernels():
         for k in ("PF", "PM", "PS"):
             net.initial_states[k].mul_(-1.0)
         assert coupling_scores(net, codec, batch)["vision_mse_visual_neutral"] == cut
+
+
+def test_intention_ablation_takes_away_only_the_named_layers_intentions():
+    net, codec, batch = tiny_network().double(), SoftmaxCodec(), batch_of()
+    with torch.no_grad():  # P_S's intentions all alike: averaging them changes nothing
+        net.initial_states["PS"][:3] = net.initial_states["PS"][0].clone()
+    gen, _ = generation_scores(net, codec, batch)
+    ablated = intention_ablation(net, codec, batch, ["VS", "PS"])
+    assert set(ablated) == {"VS", "PS"}
+    assert ablated["PS"]["vision_mse"] == pytest.approx(gen["vision_mse"], rel=1e-9)
+    assert ablated["PS"]["joint_rmse_deg"] == pytest.approx(gen["joint_rmse_deg"], rel=1e-9)
+    assert ablated["VS"]["vision_mse"] != pytest.approx(gen["vision_mse"], rel=1e-6)  # V_S's differ
+    before = {k: p.detach().clone() for k, p in net.initial_states.items()}
+    intention_ablation(net, codec, batch)  # every layer by default, parameters untouched
+    assert all(torch.equal(before[k], p) for k, p in net.initial_states.items())
 
 
 def test_a_pathway_reset_mid_sequence_is_scored_from_the_reset_on():

@@ -144,3 +144,7 @@ def test_report_script_writes_results_and_figures(run_dir, tmp_path):
     assert all(d["steps"] > 0 and d["spread"] > 0 for d in dist["ers_vision"].values())
     assert "state_distances" in md and "| entrain_motor |" in md
     assert "unoptimised_start '{vision: carry, motor: neutral}'" in md  # the page's command can be pasted as is
+    assert set(results["intention_ablation"]) == {"VF", "VM", "VS", "PF", "PM", "PS"}
+    over = results["pca"]["PS"]["silhouette_over_time"]
+    assert over["0"] == pytest.approx(results["pca"]["PS"]["silhouette"])  # u^0: Fig. 2c's number
+    assert "1" in over and "| none |" in md and "| PS | " in md and "t = 1" in md
