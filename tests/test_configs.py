@@ -149,7 +149,10 @@ def test_quick_yaml_is_quick_dec16_with_the_recall_from_vision_recipe():
     stacked = parse("quick_dec16.yaml", "recall_vision.yaml")
     model = quick.model.init_args
     assert list(model.proprio.tau) == [2.0, 4.0, 16.0] and list(old.model.init_args.proprio.tau) == [2.0, 4.0, 8.0]
-    assert model.pathway_swap == 0.5 and model.aid_pathways == "proprioceptive" and model.slow_state_penalty == 0.01
+    assert model.pathway_swap == 0.5 and model.slow_state_penalty == 0.01
+    # P alone is swapped, as in recall_vision.yaml; either pathway starts neutral (since December 18)
+    assert dict(model.aid_pathways) == {"pathway_swap": "proprioceptive", "intention_dropout": "both"}
+    assert stacked.model.init_args.aid_pathways == "proprioceptive"
     assert (model.ers.window, model.ers.iterations, model.ers.lr) == (25, 10, 0.1)
     assert {k: list(v) for k, v in model.ers.layers.items()} == {
         "vision": ["VF", "VM", "VS"],
@@ -158,11 +161,11 @@ def test_quick_yaml_is_quick_dec16_with_the_recall_from_vision_recipe():
     assert {k: list(v) for k, v in model.ers.start_layers.items()} == {"motor": ["PF", "PM", "PS"]}
     assert model.ers.start_intentions is True  # both conditions start from the learned intentions
     # the training is recall_vision.yaml's but for the visual pathway's learning rate (lr_scales, since December
-    # 17); trainer.test's ERS, the time cap, the schedule's fit into it (TimeBudgetSchedule) and the run's name
+    # 17) and intention dropout on either pathway (since December 18); trainer.test's ERS, the time cap, the schedule's fit into it (TimeBudgetSchedule) and the run's name
     # differ too
     differ = ("config", "model.init_args.ers", "trainer.max_time", "trainer.logger.init_args.name", "trainer.callbacks")
-    lr = "model.init_args.lr_scales"
-    assert without(quick, *differ, lr) == without(stacked, *differ, lr)
+    lr, aids = "model.init_args.lr_scales", "model.init_args.aid_pathways"
+    assert without(quick, *differ, lr, aids) == without(stacked, *differ, lr, aids)
     faster = {"network.visual", "network.initial_states"}  # the visual pathway and every initial state
     assert dict(model.lr_scales) == dict.fromkeys(faster, 1.43) and stacked.model.init_args.lr_scales is None
     assert model.optimizer.init_args.lr * 1.43 == pytest.approx(0.005, rel=1e-3)  # "batches of 4, lr 0.005"
