@@ -161,8 +161,8 @@ def test_quick_yaml_is_quick_dec16_with_the_recall_from_vision_recipe():
     assert {k: list(v) for k, v in model.ers.start_layers.items()} == {"motor": ["PF", "PM", "PS"]}
     assert model.ers.start_intentions is True  # both conditions start from the learned intentions
     # the training is recall_vision.yaml's but for the visual pathway's learning rate (lr_scales, since December
-    # 17) and intention dropout on either pathway (since December 18); trainer.test's ERS, the time cap, the schedule's fit into it (TimeBudgetSchedule) and the run's name
-    # differ too
+    # 17) and intention dropout on either pathway (since December 18); trainer.test's ERS, the time cap, the
+    # schedule's fit into it (TimeBudgetSchedule) and the run's name differ too
     differ = ("config", "model.init_args.ers", "trainer.max_time", "trainer.logger.init_args.name", "trainer.callbacks")
     lr, aids = "model.init_args.lr_scales", "model.init_args.aid_pathways"
     assert without(quick, *differ, lr, aids) == without(stacked, *differ, lr, aids)
