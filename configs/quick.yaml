@@ -81,9 +81,8 @@ model:
     lr_scales:                   # the visual pathway learns at 1.43 × 0.0035 = 0.005: better frames in the
       network.visual: 1.43       # epochs a slow hour gives, where lr 0.005 for every parameter unsettled the
                                  # proprioceptive pathway (docs/results.md, section "A faster visual pathway")
-      network.initial_states: 1.43   # and so do all six layers' initial states: P_S's separate the gesture
-                                     # types a little more, still weakly (section "Starting ERS from the
-                                     # learned intentions")
+      network.initial_states: 1.43   # and so do all six layers' initial states (section "Starting ERS
+                                     # from the learned intentions")
     ers:                         # W = 25, 10 iterations: cheaper than the paper's W = 30 / 50 iterations
       window: 25                 # (20 until December 17: 25 recalls the frames from the joints a little better)
       iterations: 10
