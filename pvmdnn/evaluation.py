@@ -124,16 +124,21 @@ def joint_rmse_deg(codec: SoftmaxCodec, predicted_motor: Tensor, target_deg: Ten
 
 
 def generation_scores(
-    network: PVMDNN, codec: SoftmaxCodec, batch: dict[str, Tensor], record: Sequence[str] = ()
+    network: PVMDNN,
+    codec: SoftmaxCodec,
+    batch: dict[str, Tensor],
+    record: Sequence[str] = (),
+    initial: dict[str, Tensor] | None = None,
 ) -> tuple[dict, Rollout]:
     """Experiment 1: closed-loop generation from each primitive's learned u^0 and the home input.
 
     Returns ``vision_mse``, ``joint_rmse_deg`` and, as a yardstick, ``mean_frame_mse`` (a predictor
     that outputs each sequence's mean frame at every step), with the rollout (recording ``record``).
+    ``initial`` (layer -> (B, *shape)) replaces the learned u^0 of the batch's sequences.
     """
     vision, motor = batch["vision"], batch["motor"]
     with torch.no_grad():
-        u0 = network.learned_initial_internal(batch["idxd"])
+        u0 = network.learned_initial_internal(batch["idxd"]) if initial is None else initial
         r = network.imagine(u0, vision[:, 0], motor[:, 0], vision.shape[1] - 1, record=tuple(record))
     target = vision[:, 1:]
     mean_frame = target.mean(1, keepdim=True).expand_as(target)
@@ -246,18 +251,14 @@ def intention_ablation(
     Returns:
         layer -> ``vision_mse``, ``joint_rmse_deg`` of the generation without that layer's intentions.
     """
-    vision, motor, joints = batch["vision"], batch["motor"], batch["joints"]
-    out = {}
     with torch.no_grad():
         u0 = network.learned_initial_internal(batch["idxd"])
-        for layer in layers:
-            u = dict(u0)
-            u[layer] = u0[layer].mean(0, keepdim=True).expand_as(u0[layer])  # (B, *shape), one state for all
-            r = network.imagine(u, vision[:, 0], motor[:, 0], vision.shape[1] - 1)
-            out[layer] = {
-                "vision_mse": vision_mse(r.vision, vision[:, 1:]),
-                "joint_rmse_deg": joint_rmse_deg(codec, r.motor, joints[:, 1:]),
-            }
+    out = {}
+    for layer in layers:
+        u = dict(u0)
+        u[layer] = u0[layer].mean(0, keepdim=True).expand_as(u0[layer])  # (B, *shape), one state for all
+        scores, _ = generation_scores(network, codec, batch, initial=u)
+        out[layer] = {k: scores[k] for k in ("vision_mse", "joint_rmse_deg")}
     return out
 
 

@@ -189,17 +189,14 @@ def intention_lines(r: dict, e1: dict) -> list[str]:
     lines = []
     over = {k: v["silhouette_over_time"] for k, v in r["pca"].items() if "silhouette_over_time" in v}
     if over:
-        steps = sorted({int(t) for v in over.values() for t in v})
+        steps = sorted({t for v in over.values() for t in v})
         lines += [
             "The same silhouette for the states u^t the generation runs through (t = 0: the initial states",
             "above): a layer whose u^0 does not separate the gesture types may take them from another layer.",
             "",
             "| layer | " + " | ".join(f"t = {t}" for t in steps) + " |",
             "|---|" + "---|" * len(steps),
-            *(
-                f"| {k} | " + " | ".join(f"{v.get(t, v.get(str(t), float('nan'))):.3f}" for t in steps) + " |"
-                for k, v in over.items()
-            ),
+            *(f"| {k} | " + " | ".join(f"{v.get(t, float('nan')):.3f}" for t in steps) + " |" for k, v in over.items()),
             "",
         ]
     if "intention_ablation" in r:
@@ -382,6 +379,7 @@ def main(argv: list[str] | None = None) -> dict:
     )
     fig.savefig(out / "fig2b_frames.png", dpi=110, bbox_inches="tight")
     results["pca"] = {}
+    steps = [0, 1, 2, 5, 10, 20, 40, train["vision"].shape[1] - 1]  # silhouettes over the generation
     for layer in ("VS", "PS"):
         states = net.initial_states[layer].detach()[: len(info["names"])].flatten(1).double().numpy()
         pca = initial_state_pca(states, info["gesture"])
@@ -392,7 +390,6 @@ def main(argv: list[str] | None = None) -> dict:
         pca_figure(pca, info["names"], info["gesture"], f"initial states of {layer}").savefig(
             out / f"fig2c_pca_{layer}.png", dpi=110
         )
-        steps = [0, 1, 2, 5, 10, 20, 40, train["vision"].shape[1] - 1]
         internal = rollout.internal[layer][: len(info["names"])].flatten(2).double().numpy()  # (N, T, F)
         results["pca"][layer]["silhouette_over_time"] = silhouettes_over_time(states, internal, info["gesture"], steps)
     results["intention_ablation"] = intention_ablation(net, codec, train)
