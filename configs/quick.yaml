@@ -83,9 +83,9 @@ model:
                                  # proprioceptive pathway (docs/results.md, section "A faster visual pathway")
       network.initial_states: 1.43   # and so do all six layers' initial states (section "Starting ERS
                                      # from the learned intentions")
-    ers:                         # W = 30 (the paper's), 20 iterations: cheaper than the paper's 50
-      window: 30                 # (20 until December 17, then 25 / 10 iterations until December 18: W = 30 / 20
-      iterations: 20             # recalls the frames from the joints a little better; docs/results.md)
+    ers:                         # W = 25, 10 iterations: cheaper than the paper's W = 30 / 50 iterations
+      window: 25                 # (20 until December 17: 25 recalls the frames from the joints a little better)
+      iterations: 10
       lr: 0.1
       layers:                    # the states each condition's ERS updates
         vision: [VF, VM, VS]     # ERS on vision: the visual pathway; the proprioceptive one follows V_S

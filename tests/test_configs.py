@@ -153,7 +153,7 @@ def test_quick_yaml_is_quick_dec16_with_the_recall_from_vision_recipe():
     # P alone is swapped, as in recall_vision.yaml; either pathway starts neutral (since December 18)
     assert dict(model.aid_pathways) == {"pathway_swap": "proprioceptive", "intention_dropout": "both"}
     assert stacked.model.init_args.aid_pathways == "proprioceptive"
-    assert (model.ers.window, model.ers.iterations, model.ers.lr) == (30, 20, 0.1)
+    assert (model.ers.window, model.ers.iterations, model.ers.lr) == (25, 10, 0.1)
     assert {k: list(v) for k, v in model.ers.layers.items()} == {
         "vision": ["VF", "VM", "VS"],
         "motor": ["VS", "PF", "PM", "PS"],
