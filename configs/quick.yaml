@@ -101,6 +101,10 @@ model:
       start_intentions: true     # the first W steps start from a softmax-weighted mean of the 16 learned
                                  # intentions, not from u = 0 (docs/results.md, section "Starting ERS from
                                  # the learned intentions")
+      proposals:                 # once the window slides, ERS on proprioception may jump to the state of the
+        motor: true              # training primitives' closed-loop runs whose own predictions best explain the
+                                 # window's joints: a primitive that starts mid-sequence (docs/results.md,
+                                 # section "Jumping to the learned repertoire")
     test_steps: null                             # every step of the 4 ERS test sequences
     recognition_layers:          # each modality's conditions are recognised on their pathway (docs/results.md)
       vision: [VS, PS]           # the slow layers

@@ -38,3 +38,4 @@ model:
       subspace_scale: 1.0                                       # quick.yaml's subspace
       subspace_prior: 0.0
       start_intentions: false                                   # from u = 0, as documented
+      proposals: false                                          # no jumps to the repertoire (later)

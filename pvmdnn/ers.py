@@ -193,6 +193,20 @@ class ERSConfig:
             carries on from the optimised trajectory as without the option. Either one value for
             every condition or a mapping modality -> value (``{motor: true}``; a modality left
             out: false). Not in the paper; default ``False``.
+        proposals: Whether a sliding window (s > 0) may jump to a state of the learned
+            repertoire before its Adam updates: the states u of every layer along the training
+            primitives' closed-loop runs from their learned intentions (Experiment 1's
+            generations, ``StateSubspace.runs``), primitive i at step p, with that run's own
+            prediction of frame p as the first input of the modality not observed. Each
+            candidate (i, p) is screened by how well the run's predictions of frames p+1..p+n
+            match the window's observations (the same E, without rolling the network); the
+            ``proposal_candidates`` best are rolled out from U_s = u_{i,p} through the window,
+            and the best of them replaces the warm-started U_s where its window error is
+            lower. A new primitive that starts mid-sequence is otherwise reached only by Adam
+            moving the states away from the previous one. Nothing of the test sequences but
+            their observed modality enters. Same format as ``start_intentions``. Not in the
+            paper; default ``False``.
+        proposal_candidates: How many screened candidates to roll out at each window, >= 1.
     """
 
     window: int = 30
@@ -212,6 +226,8 @@ class ERSConfig:
     subspace_scale: float = 1.0
     subspace_prior: float = 0.0
     start_intentions: bool | dict[str, bool] = False
+    proposals: bool | dict[str, bool] = False
+    proposal_candidates: int = 4
 
     def __post_init__(self) -> None:
         self.window = _integer_at_least("ers.window (W)", self.window, 1)
@@ -259,6 +275,8 @@ class ERSConfig:
                 "states, but ers.subspace names none; set ers.subspace (e.g. {motor: {VS: 32}}) or subspace_prior: 0"
             )
         self.start_intentions = self._per_modality("ers.start_intentions", self.start_intentions, self._flag)
+        self.proposals = self._per_modality("ers.proposals", self.proposals, self._flag)
+        self.proposal_candidates = _integer_at_least("ers.proposal_candidates", self.proposal_candidates, 1)
         if self.unobserved_first_input not in ("prediction", "observation"):
             raise ValueError(
                 f"ers.unobserved_first_input must be 'prediction' or 'observation', got {self.unobserved_first_input!r}"
@@ -350,6 +368,17 @@ class ERSConfig:
             return self.start_intentions.get(modality, False)
         return self.start_intentions
 
+    def proposals_for(self, modality: str) -> bool:
+        """Whether ``modality``'s sliding windows may jump to the learned repertoire (``proposals``)."""
+        if isinstance(self.proposals, dict):
+            return self.proposals.get(modality, False)
+        return self.proposals
+
+    @property
+    def uses_proposals(self) -> bool:
+        """Whether some condition uses ``proposals`` (and so needs the training primitives' runs)."""
+        return any(self.proposals_for(m) for m in MODALITIES)
+
     def start_for(self, modality: str) -> str:
         """``"carry"`` or ``"neutral"``: where ``modality``'s condition starts the layers it does not optimise."""
         if isinstance(self.unoptimised_start, dict):
@@ -397,6 +426,8 @@ class ERSResult:
         window_motor_error: Unweighted E_P over the window after optimisation, (B, T').
         window_start: The window start s of each step, (T',) long. ``None`` for entrainment.
         final_window_initial: The optimised U_s of the last window, layer -> (B, *shape).
+        proposal_accepted: Where the window jumped to a state of the repertoire
+            (``ERSConfig.proposals``), (B, T') bool; ``None`` for entrainment.
     """
 
     vision: Tensor
@@ -411,6 +442,7 @@ class ERSResult:
     window_motor_error: Tensor | None = None
     window_start: Tensor | None = None
     final_window_initial: dict[str, Tensor] | None = None
+    proposal_accepted: Tensor | None = None
 
     def select(self, index: int | slice | Tensor) -> ERSResult:
         """The result of a subset of the batch (e.g. one condition of a mixed batch)."""
@@ -439,10 +471,13 @@ class StateSubspace:
             states span fewer than K directions).
         states: layer -> (M, D), the states the directions were taken from (for
             ``ERSConfig.subspace_prior``); ``None`` when not kept.
+        runs: The closed-loop runs themselves, every layer recorded, (N, T, ...) (for
+            ``ERSConfig.proposals``); ``None`` when not kept.
     """
 
     directions: dict[str, Tensor]
     states: dict[str, Tensor] | None = None
+    runs: Rollout | None = None
 
     @classmethod
     def from_states(cls, internal: dict[str, Tensor], components: dict[str, int]) -> StateSubspace:
@@ -471,7 +506,13 @@ class StateSubspace:
 
     @classmethod
     def from_network(
-        cls, network: PVMDNN, vision: Tensor, motor: Tensor, components: dict[str, int], index: Tensor | None = None
+        cls,
+        network: PVMDNN,
+        vision: Tensor,
+        motor: Tensor,
+        components: dict[str, int],
+        index: Tensor | None = None,
+        keep_runs: bool = False,
     ) -> StateSubspace:
         """PCA of the closed-loop trajectories of the training primitives (Experiment 1's generation).
 
@@ -484,14 +525,19 @@ class StateSubspace:
             motor: Training softmax codes, (N, T, D, S) (only frame 0 is read).
             components: layer -> K (e.g. ``ERSConfig.subspace_components``).
             index: The learned initial state of each sequence, (N,); default 0..N-1.
+            keep_runs: Keep the runs, with every layer recorded, as ``runs`` (for ``ERSConfig.proposals``).
         """
         _check_inputs(network, vision, motor)
         if index is None:
             index = torch.arange(vision.shape[0], device=vision.device)
         with torch.no_grad():
             u0 = network.learned_initial_internal(index)
-            r = network.imagine(u0, vision[:, 0], motor[:, 0], vision.shape[1], record=tuple(components))
-        return cls.from_states(r.internal, components)
+            record = LAYERS if keep_runs else tuple(components)
+            r = network.imagine(u0, vision[:, 0], motor[:, 0], vision.shape[1], record=record)
+        out = cls.from_states(r.internal, components)
+        if keep_runs:
+            out.runs = r
+        return out
 
 
 @dataclass
@@ -606,6 +652,12 @@ class ErrorRegression:
                         f"ers.subspace_prior needs the training states of {missing}; the StateSubspace holds none "
                         "(make it with StateSubspace.from_states or from_network)"
                     )
+        if self.config.uses_proposals and (subspace is None or subspace.runs is None):
+            raise ValueError(
+                "ers.proposals needs the training primitives' closed-loop runs: pass "
+                "subspace=StateSubspace.from_network(network, train_vision, train_motor, "
+                "config.subspace_components, keep_runs=True) to ErrorRegression"
+            )
 
     # ------------------------------------------------------------------ helpers
     def modality_weights(self, modality: str | Sequence[str] | Tensor | None, batch_size: int, like: Tensor) -> Tensor:
@@ -886,6 +938,101 @@ class ErrorRegression:
                     c.z.zero_()
         return before
 
+    def propose(
+        self,
+        params: dict[str, Tensor],
+        first_v: Tensor,
+        first_m: Tensor,
+        start: int,
+        target_v: Tensor,
+        target_m: Tensor,
+        w: Tensor,
+        enabled: Tensor,
+        observed: Tensor,
+        restart: dict[str, Tensor],
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """Jump U_s to a state of the learned repertoire where that lowers the window error (``ERSConfig.proposals``).
+
+        The repertoire is ``subspace.runs``: the training primitives' closed-loop runs, u_{i,j} the state
+        after step j of primitive i's run, which predicted frame j+1. A window of n steps from
+        U_s = u_{i,p-1} (input p) predicts frames p+1..p+n, which the run predicted at its steps p..p+n-1.
+
+        Args:
+            params: The warm-started leaves U_s, layer -> (B, *shape); overwritten in place where the window jumps.
+            first_v: The window's first visual input, (B, H, W).
+            first_m: Its first proprioceptive input, (B, D, S).
+            start: The window start s > 0.
+            target_v: Cleaned visual targets of frames s+1..t, (B, n, H, W).
+            target_m: Cleaned proprioceptive targets, (B, n, D, S).
+            w: (w_V, w_P) per element, (B, 2).
+            enabled: Whether element b's condition uses proposals, (B,) bool.
+            observed: Whether each modality is observed, (B, 2, 1, 1) bool.
+            restart: ``restart_masks``: layers that restart from u = 0 where a condition does not optimise them.
+
+        Returns:
+            The first inputs (new tensors where the window jumped: the unobserved modality's becomes the
+            run's own prediction of frame p) and where the window jumped, (B,) bool.
+        """
+        runs = self.subspace.runs
+        n = target_v.shape[1]
+        num, length = runs.vision.shape[:2]
+        phases = length - n  # p = 1..length-n: the run has predictions of frames p+1..p+n
+        jumped = torch.zeros_like(enabled)
+        if phases < 1 or not bool(enabled.any()):
+            return first_v, first_m, jumped
+        idx = enabled.nonzero().flatten()  # (E,)
+        we = w[idx]  # (E, 2)
+        # Screening: E of the runs' own predictions against the window's observations, for every (i, p).
+        score = we.new_zeros(len(idx), num, phases)  # (E, N, P)
+        if bool((we[:, 1] > 0).any()):
+            tm = target_m[idx].flatten(2)  # (E, n, D S)
+            win = runs.motor_log.flatten(2).unfold(1, n, 1)[:, 1 : phases + 1]  # (N, P, D S, n)
+            entropy = (tm * tm.clamp_min(1e-12).log()).sum((1, 2))  # Σ P̄ log P̄, (E,)
+            kl = entropy[:, None, None] - torch.einsum("end,ipdn->eip", tm, win)  # Σ P̄ log(P̄ / P)
+            score = score + we[:, 1, None, None] * kl
+        if bool((we[:, 0] > 0).any()):
+            tv = target_v[idx].flatten(2)  # (E, n, H W)
+            win = runs.vision.flatten(2).unfold(1, n, 1)[:, 1 : phases + 1]  # (N, P, H W, n)
+            sq = tv.pow(2).sum((1, 2))[:, None, None] - 2 * torch.einsum("end,ipdn->eip", tv, win)
+            score = score + we[:, 0, None, None] * (sq + win.pow(2).sum((2, 3)))
+        k = min(self.config.proposal_candidates, num * phases)
+        top = score.flatten(1).topk(k, largest=False).indices  # (E, k)
+        prim, phase = top // phases, top % phases + 1  # primitive i and phase p: U_s = u_{i,p-1}
+        count = len(idx)
+        obs_v, obs_m = observed[idx, 0].unsqueeze(1), observed[idx, 1].unsqueeze(1)  # (E, 1, 1, 1)
+        rep_v = torch.where(obs_v, first_v[idx].unsqueeze(1), runs.vision[prim, phase - 1])  # (E, k, H, W)
+        rep_m = torch.where(obs_m, first_m[idx].unsqueeze(1), runs.motor[prim, phase - 1])  # (E, k, D, S)
+        cand = {}
+        for key, x in params.items():
+            rep = runs.internal[key][prim, phase - 1]  # (E, k, *shape)
+            if key in restart:
+                rep = rep * restart[key][idx].unsqueeze(1)
+            cand[key] = torch.cat([x.detach()[idx].unsqueeze(1), rep], 1)  # (E, k+1, *shape): 0 = warm start
+        v_in = torch.cat([first_v[idx].unsqueeze(1), rep_v], 1)  # (E, k+1, H, W)
+        m_in = torch.cat([first_m[idx].unsqueeze(1), rep_m], 1)
+
+        def flat(x: Tensor) -> Tensor:  # (E, k+1, ...) -> (E (k+1), ...)
+            return x.flatten(0, 1)
+
+        def each(x: Tensor) -> Tensor:  # (E, ...) -> (E (k+1), ...)
+            return flat(x.unsqueeze(1).expand(count, k + 1, *x.shape[1:]))
+
+        with torch.no_grad():
+            state = self._window_state({key: flat(x) for key, x in cand.items()}, start)
+            r = self.network.rollout(state, n, "closed", flat(v_in).unsqueeze(1), flat(m_in).unsqueeze(1))
+            e = self._window_error(r, n, each(target_v[idx]), each(target_m[idx]), each(we)).view(count, k + 1)
+            best = e.argmin(1)  # (E,): 0 keeps the warm start
+            move = best > 0
+            if not bool(move.any()):
+                return first_v, first_m, jumped
+            rows, pick = idx[move], best[move]
+            for key, x in params.items():
+                x[rows] = cand[key][move, pick]
+            first_v, first_m = first_v.clone(), first_m.clone()
+            first_v[rows], first_m[rows] = v_in[move, pick], m_in[move, pick]
+        jumped[rows] = True
+        return first_v, first_m, jumped
+
     def _run(
         self, vision: Tensor, motor: Tensor, steps: int, w: Tensor, record: tuple[str, ...], progress: ProgressFn | None
     ) -> ERSResult:
@@ -912,6 +1059,10 @@ class ErrorRegression:
         out_v, out_m, out_mlog = [], [], []
         err, err0, err_v, err_p = (vision.new_zeros(batch, steps) for _ in range(4))
         acts: dict[str, list[Tensor]] = {k: [] for k in record}
+        proposing = None  # (B,) bool: the elements whose condition uses ERSConfig.proposals
+        if cfg.uses_proposals:
+            proposing = torch.tensor([cfg.proposals_for(m) for m in self.condition_names(w)], device=vision.device)
+        jumped = torch.zeros(batch, steps, dtype=torch.bool, device=vision.device)
         for t in range(steps):
             s = max(0, t - big_w)
             n = t - s
@@ -928,15 +1079,21 @@ class ErrorRegression:
                         first_m = torch.where(observed[:, 1], first_m, prev.motor[:, 0])
                 start = s
             start_mixture = mixture if s == 0 else None  # the intentions serve the sequence-start windows only
-            if optimizer is None or not cfg.keep_moments:
+            target_v, target_m = vision[:, s + 1 : t + 1], motor[:, s + 1 : t + 1]  # frames s+1..t
+            clean_v = torch.where(observed[:, 0, None], target_v, 0.0)  # (B, n, H, W)
+            clean_m = torch.where(observed[:, 1, None], target_m, 0.0)  # (B, n, D, S)
+            moved = False
+            if proposing is not None and s > 0 and n > 0:  # ERSConfig.proposals: jump to the repertoire?
+                first_v, first_m, jumped[:, t] = self.propose(
+                    params, first_v, first_m, s, clean_v, clean_m, w, proposing, observed, restart
+                )
+                moved = bool(jumped[:, t].any())
+            if optimizer is None or not cfg.keep_moments or moved:
                 leaves = [params[k] for k in optimised] + [c.z for c in coords.values()]
                 if start_mixture is not None:
                     leaves.append(start_mixture.logits)
                 optimizer = torch.optim.Adam(leaves, lr=cfg.lr, betas=cfg.betas)
             v_in, m_in = first_v.unsqueeze(1), first_m.unsqueeze(1)  # (B, 1, H, W), (B, 1, D, S)
-            target_v, target_m = vision[:, s + 1 : t + 1], motor[:, s + 1 : t + 1]  # frames s+1..t
-            clean_v = torch.where(observed[:, 0, None], target_v, 0.0)  # (B, n, H, W)
-            clean_m = torch.where(observed[:, 1, None], target_m, 0.0)  # (B, n, D, S)
             if n > 0:
                 masks = start_masks if s == 0 else grad_masks
                 err0[:, t] = self.optimise_window(
@@ -1010,6 +1167,7 @@ class ErrorRegression:
                 [max(0, t - big_w) for t in range(steps)], dtype=torch.long, device=vision.device
             ),
             final_window_initial={k: p.detach().clone() for k, p in u_s.items()},
+            proposal_accepted=jumped,
         )
 
 

@@ -95,13 +95,19 @@ def ers_subspace(network: PVMDNN, train_batch: dict[str, Tensor], config: ERSCon
     """The state subspace ``config.subspace`` asks for, from a batch holding every training sequence.
 
     PCA of the closed-loop generation of each training sequence from its learned initial state
-    (index ``idxd``), as for the recognition reference; ``None`` when the config names no subspace.
+    (index ``idxd``), as for the recognition reference, keeping the runs themselves when the config's
+    ``proposals`` jump to them; ``None`` when the config names no subspace and no proposals.
     """
     components = config.subspace_components
-    if not components:
+    if not components and not config.uses_proposals:
         return None
     return StateSubspace.from_network(
-        network, train_batch["vision"], train_batch["motor"], components, index=train_batch["idxd"]
+        network,
+        train_batch["vision"],
+        train_batch["motor"],
+        components,
+        index=train_batch["idxd"],
+        keep_runs=config.uses_proposals,
     )
 
 

@@ -554,10 +554,10 @@ class PVMDNNModule(L.LightningModule):
         self._subspace = None
         dm = getattr(self.trainer, "datamodule", None)
         if dm is None or not hasattr(dm, "training_batch"):
-            if self.ers_config.subspace_components:
+            if self.ers_config.subspace_components or self.ers_config.uses_proposals:
                 raise RuntimeError(
-                    "ers.subspace needs the training sequences (a datamodule with training_batch()) to take the "
-                    "state subspace from"
+                    "ers.subspace and ers.proposals need the training sequences (a datamodule with "
+                    "training_batch()) to take the state subspace and the repertoire from"
                 )
             return  # no training sequences to recognise: recognition scores are NaN
         train = outside_inference_mode(dm.training_batch(), self.device)

@@ -2,7 +2,7 @@
 
     python scripts/ers.py --config CONFIG --ckpt_path CKPT [--condition ers_vision] \
         [--sequence 0] [--npz my.npz] [--window 30 --iterations 50 --lr 0.1] [--layers ...] \
-        [--subspace VS:32 [--subspace_prior 1.0]] [--start_intentions] [--steps N] [--out DIR]
+        [--subspace VS:32 [--subspace_prior 1.0]] [--start_intentions] [--proposals] [--steps N] [--out DIR]
 
 Writes ``<out>/fig3_<condition>.png`` (observed vs. predicted frames over time, joint
 trajectories, prediction error per step), ``<out>/fig4_<condition>.png`` (PCA of V_S, P_S and
@@ -71,6 +71,11 @@ def parse(argv: list[str] | None) -> tuple[argparse.Namespace, list[str]]:
         action="store_true",
         help="start the windows at the sequence start from a weighted mean of the learned intentions (not neutral)",
     )
+    p.add_argument(
+        "--proposals",
+        action="store_true",
+        help="let sliding windows jump to the training runs' states that explain them (ers.proposals)",
+    )
     p.add_argument("--steps", type=int, default=None, help="ERS time steps (default: the whole sequence)")
     p.add_argument("--out", default="ers_out")
     return p.parse_known_args(argv)
@@ -117,6 +122,7 @@ def main(argv: list[str] | None = None) -> dict:
         subspace_scale=opts.subspace_scale,
         subspace_prior=opts.subspace_prior,
         start_intentions=opts.start_intentions,
+        proposals=opts.proposals,
     )
     train = dm.training_batch()
     target = recognition_target(net, train, dm.sequence_info["gesture"], layers=("VS", "PS"))

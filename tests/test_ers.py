@@ -272,6 +272,9 @@ def test_entrainment_uses_only_the_named_modality(trained, modality, external, c
         ({"start_intentions": "yes"}, "start_intentions"),
         ({"start_intentions": {"touch": True}}, "start_intentions"),
         ({"start_intentions": {"motor": 1}}, "start_intentions.motor"),
+        ({"proposals": "yes"}, "ers.proposals"),
+        ({"proposals": {"touch": True}}, "ers.proposals"),
+        ({"proposal_candidates": 0}, "ers.proposal_candidates"),
     ],
 )
 def test_config_validation(kwargs, key):
@@ -627,3 +630,72 @@ def test_start_intentions_leave_the_other_conditions_of_a_batch_alone(trained):
     torch.testing.assert_close(both.vision[:1], alone.vision, rtol=1e-5, atol=1e-6)
     motor_alone = ErrorRegression(net, config).run(vision[1:2], motor[1:2], steps=6, modality="motor")
     torch.testing.assert_close(both.vision[1:], motor_alone.vision, rtol=1e-5, atol=1e-6)
+
+
+# ---------------------------------------------------------------------------- proposals (ERSConfig.proposals)
+def _repertoire(net, vision, motor) -> StateSubspace:
+    return StateSubspace.from_network(net, vision, motor, {}, keep_runs=True)
+
+
+def test_proposals_need_the_runs(trained):
+    net, vision, motor = trained
+    with pytest.raises(ValueError, match="keep_runs=True"):
+        ErrorRegression(net, small_config(proposals={"motor": True}))
+    with pytest.raises(ValueError, match="keep_runs=True"):
+        ErrorRegression(net, small_config(proposals=True), StateSubspace.from_network(net, vision, motor, {"VS": 1}))
+    runs = _repertoire(net, vision, motor).runs
+    assert runs.vision.shape[:2] == (N_SEQ, LENGTH) and set(runs.internal) == {"VF", "VM", "VS", "PF", "PM", "PS"}
+
+
+def test_a_window_jumps_to_the_run_that_explains_its_observations(trained):
+    """Observing primitive 1's own predicted joints from phase p, a window warm-started in primitive 0 jumps
+    to primitive 1's state at p, with primitive 1's own predicted frame p as its first visual input."""
+    net, vision, motor = trained
+    rep = _repertoire(net, vision, motor)
+    runs, i, p, n = rep.runs, 1, 3, 4
+    ers = ErrorRegression(net, small_config(window=n, proposals={"motor": True}), rep)
+    w = ers.modality_weights(["motor", "motor"], 2, vision)
+    # element 0: proposals on; element 1: the same window with proposals off (its condition does not use them)
+    params = {k: x[[0, 0], p - 1].clone().requires_grad_(True) for k, x in runs.internal.items()}
+    warm = {k: x.detach().clone() for k, x in params.items()}
+    first_v = runs.vision[[0, 0], p - 1]  # the warm start's own prediction of frame p
+    first_m = runs.motor[[i, i], p - 1]  # the observed modality: primitive 1's frame p
+    target_m = runs.motor[[i, i], p : p + n]  # frames p+1..p+n, (2, n, D, S)
+    target_v = torch.zeros(2, n, *vision.shape[2:])  # unobserved: cleaned to zeros
+    observed = (w > 0).view(2, 2, 1, 1)
+    enabled = torch.tensor([True, False])
+    new_v, new_m, jumped = ers.propose(params, first_v, first_m, p, target_v, target_m, w, enabled, observed, {})
+    assert jumped.tolist() == [True, False]
+    for k, x in params.items():
+        torch.testing.assert_close(x[0].detach(), runs.internal[k][i, p - 1])
+        torch.testing.assert_close(x[1].detach(), warm[k][1])  # untouched
+    torch.testing.assert_close(new_v[0], runs.vision[i, p - 1])
+    torch.testing.assert_close(new_v[1], first_v[1])
+    torch.testing.assert_close(new_m, first_m)  # the observed modality's input stays the observation
+    assert torch.equal(first_v, runs.vision[[0, 0], p - 1])  # the caller's tensors are not written to
+    # From the state it jumped to the window reproduces the run's predictions: no error left.
+    with torch.no_grad():
+        r = net.rollout(ers._window_state(params, p), n, "closed", new_v.unsqueeze(1), new_m.unsqueeze(1))
+        e = ers._window_error(r, n, target_v, target_m, w)
+    assert float(e[0]) < 1e-4 < float(e[1])
+
+
+def test_proposals_recall_the_frames_of_a_primitive_that_starts_mid_sequence(trained):
+    """A test sequence switching from primitive 0's run to primitive 2's (the network's own closed-loop runs):
+    ERS on the joints alone, with proposals, recalls the unseen frames after the switch far better."""
+    net, vision, motor = trained
+    rep = _repertoire(net, vision, motor)
+    runs, w, cut = rep.runs, 3, 4
+    # frame j+1 is what the run predicted at step j; frame 0 the home frame both runs started from
+    seen_v = torch.cat([vision[:1, :1], runs.vision[:1, : cut - 1], runs.vision[2:3, cut - 1 : LENGTH - 1]], 1)
+    seen_m = torch.cat([motor[:1, :1], runs.motor[:1, : cut - 1], runs.motor[2:3, cut - 1 : LENGTH - 1]], 1)
+    config = small_config(window=w, iterations=5, modality="motor", layers={"motor": ("PF", "PM", "PS")})
+    errors = {}
+    for flag in (False, True):
+        ers = ErrorRegression(net, dataclasses.replace(config, proposals=flag), rep)
+        res = ers.run(seen_v, seen_m, steps=LENGTH - 1)
+        errors[flag] = float(res.vision_error[:, cut + w :].mean())  # frames the window saw only primitive 2 for
+        if flag:
+            assert not bool(res.proposal_accepted[:, : w + 1].any())  # no proposals while the window starts at 0
+            assert bool(res.proposal_accepted.any())
+    assert errors[True] < 0.5 * errors[False]

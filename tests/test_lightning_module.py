@@ -401,6 +401,17 @@ def test_trainer_test_takes_the_ers_subspace_from_the_training_sequences(tmp_pat
     assert sub["test/ers_motor/vision_mse"] != pytest.approx(plain["test/ers_motor/vision_mse"], rel=1e-6)
 
 
+def test_trainer_test_takes_the_proposals_repertoire_from_the_training_sequences(tmp_path):
+    """ers.proposals {motor: true}: trainer.test keeps the training runs and changes only ERS on proprioception."""
+    dm = tiny_test_datamodule(tmp_path)
+    settings = {"test_steps": 12, "window": 3, "iterations": 3}
+    plain = tiny_test_metrics(dm, **settings)
+    jumping = tiny_test_metrics(dm, **settings, proposals={"motor": True})
+    for m in ("vision_mse", "joint_rmse_deg"):
+        assert jumping[f"test/ers_vision/{m}"] == pytest.approx(plain[f"test/ers_vision/{m}"], rel=1e-5)
+    assert jumping["test/ers_motor/vision_mse"] != pytest.approx(plain["test/ers_motor/vision_mse"], rel=1e-6)
+
+
 def test_ers_settings_can_be_given_as_a_mapping_and_are_checked():
     assert make_module(ers={"window": 3, "iterations": 2}).ers_config.window == 3
     with pytest.raises(ValueError, match="ers.window"):

@@ -89,6 +89,7 @@ def test_ers_script_passes_layers_and_start_layers(run_dir, tmp_path):
         run("--subspace_prior", "1")  # without a subspace
     intended = run("--layers", "VS", "PF", "PM", "PS", "--start_layers", "PF", "PM", "PS", "--start_intentions")
     assert intended["vision_mse"] != held["vision_mse"]  # the first windows start from the learned intentions
+    assert run("--proposals")["vision_mse"] != run()["vision_mse"]  # sliding windows jump to the repertoire
     with pytest.raises(SystemExit, match="LAYER:K"):
         run("--subspace", "VS")
     with pytest.raises(ValueError, match="ers.subspace"):
