@@ -966,7 +966,8 @@ class ErrorRegression:
             target_m: Cleaned proprioceptive targets, (B, n, D, S).
             w: (w_V, w_P) per element, (B, 2).
             enabled: Whether element b's condition uses proposals, (B,) bool.
-            observed: Whether each modality is observed, (B, 2, 1, 1) bool.
+            observed: Whether each modality is observed, (B, 2, 1, 1) bool: its first input stays as it is
+                (``ERSConfig.unobserved_first_input="observation"`` keeps both).
             restart: ``restart_masks``: layers that restart from u = 0 where a condition does not optimise them.
 
         Returns:
@@ -1084,8 +1085,9 @@ class ErrorRegression:
             clean_m = torch.where(observed[:, 1, None], target_m, 0.0)  # (B, n, D, S)
             moved = False
             if proposing is not None and s > 0 and n > 0:  # ERSConfig.proposals: jump to the repertoire?
+                kept = observed if feed_prediction else torch.ones_like(observed)  # first inputs to keep
                 first_v, first_m, jumped[:, t] = self.propose(
-                    params, first_v, first_m, s, clean_v, clean_m, w, proposing, observed, restart
+                    params, first_v, first_m, s, clean_v, clean_m, w, proposing, kept, restart
                 )
                 moved = bool(jumped[:, t].any())
             if optimizer is None or not cfg.keep_moments or moved:
