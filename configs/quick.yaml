@@ -67,14 +67,16 @@ model:
       init_args: {T_max: 900, eta_min: 0.0001}
     image_log_every_n_epochs: 50
     motor_weight: 50.0           # w_P: E_P has 20 units a step against E_V's 3072 pixels (docs/results.md)
-    intention_dropout: 0.2       # a fifth of the sequences start one pathway neutral (either, aid_pathways): it must
-                                 # read the other's intention, so both slow layers' initial states carry it
+    intention_dropout: 0.1       # a tenth of the sequences start one pathway neutral (either, aid_pathways): it must
+                                 # read the other's intention, so both slow layers' initial states carry it (0.2
+                                 # until December 18: Experiment 1's frames 0.02 worse in two paired trainings;
+                                 # docs/results.md, section "Jumping to the learned repertoire")
     teacher_forcing: 0.5         # inputs half target, half prediction at first: breaks E_P's plateau
     teacher_forcing_epochs: 450  # ...falling to 0: pure closed loop, as in the paper, from epoch 450
     pathway_swap: 0.5            # half the sequences have their proprioceptive pathway swapped mid-sequence...
     aid_pathways:                # which pathway each aid acts on
       pathway_swap: proprioceptive   # ...(only that one), so it must learn to follow V_S to the sequence's primitive
-      intention_dropout: both    # P or V starts neutral, 0.1 each (P only until December 18: P_S's initial
+      intention_dropout: both    # P or V starts neutral, 0.05 each (P only until December 18: P_S's initial
                                  # states then carried no intention; docs/results.md, section "Where the
                                  # intention lives")
     slow_state_penalty: 0.01     # keeps P_S out of the tanh's flat tails (it saturates without it)

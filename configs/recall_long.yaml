@@ -26,6 +26,7 @@ model:
     teacher_forcing_epochs: 1800
     lr_scales: null              # one lr for every parameter, as documented (quick.yaml's faster visual
                                  # pathway came later)
+    intention_dropout: 0.2       # as documented (quick.yaml's 0.1 came later)
     pathway_reset: 0.3           # another 30% of the sequences: the visual pathway reset to neutral mid-sequence,
     aid_pathways: {pathway_swap: proprioceptive, pathway_reset: visual}   # so it must follow P_S back
     ers:                         # W = 30 (the paper's), 10 iterations (make fit's)
