@@ -49,6 +49,10 @@ Design choices (documented deviations / specifics):
 * Optional, not in the paper (``ERSConfig.start_intentions``): the windows at the sequence start
   can start from a softmax-weighted mean of the learned intentions (the training sequences'
   initial states) instead of the neutral u = 0, the weights' logits optimised with U_0.
+* Optional, not in the paper (``ERSConfig.proposals``): before its Adam updates a sliding window
+  (s > 0) can jump to a state along the training primitives' closed-loop runs, where that state
+  explains the window's observations better than the warm start (:meth:`ErrorRegression.propose`);
+  none while the window is as long as those runs.
 * Losses are summed over the batch and Adam is element-wise, so batch elements are
   independent: a batch gives the same result as running its elements one by one (up to
   floating-point summation order), and several conditions can run in one batch via
