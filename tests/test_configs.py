@@ -110,8 +110,15 @@ def test_the_long_recall_overlay_is_recall_vision_four_times_longer_with_visual_
     }
     assert {k: list(v) for k, v in model.ers.start_layers.items()} == {"motor": ["PF", "PM", "PS"]}
     assert model.ers.start_intentions is False and ref.ers.start_intentions is True  # C-long's ERS starts neutral
-    changed = {"lr_scheduler", "teacher_forcing_epochs", "pathway_reset", "aid_pathways", "ers", "lr_scales"}
-    changed.add("intention_dropout")
+    changed = {
+        "lr_scheduler",
+        "teacher_forcing_epochs",
+        "pathway_reset",
+        "aid_pathways",
+        "ers",
+        "lr_scales",
+        "intention_dropout",
+    }
     assert model.lr_scales is None  # one learning rate, as C-long was trained
     assert model.intention_dropout == 0.2 and ref.intention_dropout == 0.1  # C-long's, not quick.yaml's since Dec 18
     for key in set(vars(ref)) - changed:
@@ -164,8 +171,7 @@ def test_quick_yaml_is_quick_dec16_with_the_recall_from_vision_recipe():
     assert model.ers.start_intentions is True  # both conditions start from the learned intentions
     # the training is recall_vision.yaml's but for the visual pathway's learning rate (lr_scales, since December
     # 17) and intention dropout on either pathway, on a tenth of the sequences (since December 18); trainer.test's
-    # ERS, the time cap, the
-    # schedule's fit into it (TimeBudgetSchedule) and the run's name differ too
+    # ERS, the time cap, the schedule's fit into it (TimeBudgetSchedule) and the run's name differ too
     differ = ("config", "model.init_args.ers", "trainer.max_time", "trainer.logger.init_args.name", "trainer.callbacks")
     lr, aids, drop = "model.init_args.lr_scales", "model.init_args.aid_pathways", "model.init_args.intention_dropout"
     assert without(quick, *differ, lr, aids, drop) == without(stacked, *differ, lr, aids, drop)
