@@ -63,7 +63,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from typing import Literal
 
 import torch
@@ -383,6 +383,11 @@ class ERSConfig:
         """Whether some condition uses ``proposals`` (and so needs the training primitives' runs)."""
         return any(self.proposals_for(m) for m in MODALITIES)
 
+    @property
+    def needs_training_sequences(self) -> bool:
+        """Whether a :class:`StateSubspace` of the training primitives must be built (``subspace`` or ``proposals``)."""
+        return bool(self.subspace_components) or self.uses_proposals
+
     def start_for(self, modality: str) -> str:
         """``"carry"`` or ``"neutral"``: where ``modality``'s condition starts the layers it does not optimise."""
         if isinstance(self.unoptimised_start, dict):
@@ -475,8 +480,8 @@ class StateSubspace:
             states span fewer than K directions).
         states: layer -> (M, D), the states the directions were taken from (for
             ``ERSConfig.subspace_prior``); ``None`` when not kept.
-        runs: The closed-loop runs themselves, every layer recorded, (N, T, ...) (for
-            ``ERSConfig.proposals``); ``None`` when not kept.
+        runs: The closed-loop runs themselves, every layer's u recorded (``internal``; no ``activations``),
+            (N, T, ...) (for ``ERSConfig.proposals``); ``None`` when not kept.
     """
 
     directions: dict[str, Tensor]
@@ -529,7 +534,8 @@ class StateSubspace:
             motor: Training softmax codes, (N, T, D, S) (only frame 0 is read).
             components: layer -> K (e.g. ``ERSConfig.subspace_components``).
             index: The learned initial state of each sequence, (N,); default 0..N-1.
-            keep_runs: Keep the runs, with every layer recorded, as ``runs`` (for ``ERSConfig.proposals``).
+            keep_runs: Keep the runs, with every layer's u recorded, as ``runs`` (for ``ERSConfig.proposals``;
+                the activations v are dropped: proposals read only u and the predictions).
         """
         _check_inputs(network, vision, motor)
         if index is None:
@@ -540,7 +546,7 @@ class StateSubspace:
             r = network.imagine(u0, vision[:, 0], motor[:, 0], vision.shape[1], record=record)
         out = cls.from_states(r.internal, components)
         if keep_runs:
-            out.runs = r
+            out.runs = replace(r, activations={})
         return out
 
 
@@ -637,6 +643,7 @@ class ErrorRegression:
         self.network = network
         self.config = config or ERSConfig()
         self.subspace = subspace
+        self._run_frame_norms: dict[int, Tensor] = {}  # n -> Σ of the runs' squared predicted frames per window
         need = self.config.subspace_components
         if need:
             if subspace is None:
@@ -998,8 +1005,10 @@ class ErrorRegression:
         if bool((we[:, 0] > 0).any()):
             tv = target_v[idx].flatten(2)  # (E, n, H W)
             win = runs.vision.flatten(2).unfold(1, n, 1)[:, 1 : phases + 1]  # (N, P, H W, n)
+            if n not in self._run_frame_norms:  # the same for every window of n steps: computed once
+                self._run_frame_norms[n] = win.pow(2).sum((2, 3))  # (N, P)
             sq = tv.pow(2).sum((1, 2))[:, None, None] - 2 * torch.einsum("end,ipdn->eip", tv, win)
-            score = score + we[:, 0, None, None] * (sq + win.pow(2).sum((2, 3)))
+            score = score + we[:, 0, None, None] * (sq + self._run_frame_norms[n])
         k = min(self.config.proposal_candidates, num * phases)
         top = score.flatten(1).topk(k, largest=False).indices  # (E, k)
         prim, phase = top // phases, top % phases + 1  # primitive i and phase p: U_s = u_{i,p-1}

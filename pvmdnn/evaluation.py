@@ -98,14 +98,13 @@ def ers_subspace(network: PVMDNN, train_batch: dict[str, Tensor], config: ERSCon
     (index ``idxd``), as for the recognition reference, keeping the runs themselves when the config's
     ``proposals`` jump to them; ``None`` when the config names no subspace and no proposals.
     """
-    components = config.subspace_components
-    if not components and not config.uses_proposals:
+    if not config.needs_training_sequences:
         return None
     return StateSubspace.from_network(
         network,
         train_batch["vision"],
         train_batch["motor"],
-        components,
+        config.subspace_components,
         index=train_batch["idxd"],
         keep_runs=config.uses_proposals,
     )

@@ -554,7 +554,7 @@ class PVMDNNModule(L.LightningModule):
         self._subspace = None
         dm = getattr(self.trainer, "datamodule", None)
         if dm is None or not hasattr(dm, "training_batch"):
-            if self.ers_config.subspace_components or self.ers_config.uses_proposals:
+            if self.ers_config.needs_training_sequences:
                 raise RuntimeError(
                     "ers.subspace and ers.proposals need the training sequences (a datamodule with "
                     "training_batch()) to take the state subspace and the repertoire from"

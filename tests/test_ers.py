@@ -645,6 +645,34 @@ def test_proposals_need_the_runs(trained):
         ErrorRegression(net, small_config(proposals=True), StateSubspace.from_network(net, vision, motor, {"VS": 1}))
     runs = _repertoire(net, vision, motor).runs
     assert runs.vision.shape[:2] == (N_SEQ, LENGTH) and set(runs.internal) == {"VF", "VM", "VS", "PF", "PM", "PS"}
+    assert runs.activations == {}  # proposals read only u and the predictions
+
+
+def test_a_window_observing_frames_jumps_to_the_run_that_predicted_them(trained):
+    """ERS on vision: observing primitive 1's own predicted frames from phase p, a window warm-started in
+    primitive 0 jumps to primitive 1's state at p, with primitive 1's predicted joints as its first motor input;
+    a second window of the same length (the runs' frame norms then come from the cache) jumps the same way."""
+    net, vision, motor = trained
+    rep = _repertoire(net, vision, motor)
+    runs, i, p, n = rep.runs, 1, 3, 4
+    ers = ErrorRegression(net, small_config(window=n, proposals=True), rep)
+    w = ers.modality_weights("vision", 1, vision)
+    observed = (w > 0).view(1, 2, 1, 1)
+    first_v = runs.vision[[i], p - 1]  # the observed modality: primitive 1's frame p
+    first_m = runs.motor[[0], p - 1]  # the warm start's own prediction of frame p
+    target_v = runs.vision[[i], p : p + n]
+    target_m = torch.zeros(1, n, *motor.shape[2:])
+    for _ in range(2):
+        params = {k: x[[0], p - 1].clone().requires_grad_(True) for k, x in runs.internal.items()}
+        new_v, new_m, jumped = ers.propose(
+            params, first_v, first_m, p, target_v, target_m, w, torch.tensor([True]), observed, {}
+        )
+        assert jumped.tolist() == [True]
+        for k, x in params.items():
+            torch.testing.assert_close(x[0].detach(), runs.internal[k][i, p - 1])
+        torch.testing.assert_close(new_m[0], runs.motor[i, p - 1])
+        torch.testing.assert_close(new_v, first_v)
+    assert set(ers._run_frame_norms) == {n}
 
 
 def test_a_window_jumps_to_the_run_that_explains_its_observations(trained):
