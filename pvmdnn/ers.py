@@ -643,7 +643,8 @@ class ErrorRegression:
         self.network = network
         self.config = config or ERSConfig()
         self.subspace = subspace
-        self._run_frame_norms: dict[int, Tensor] = {}  # n -> Σ of the runs' squared predicted frames per window
+        # n -> Σ of the runs' squared predicted frames over each window of n steps, for the runs named beside it
+        self._run_frame_norms: tuple[Tensor | None, dict[int, Tensor]] = (None, {})
         need = self.config.subspace_components
         if need:
             if subspace is None:
@@ -1005,10 +1006,14 @@ class ErrorRegression:
         if bool((we[:, 0] > 0).any()):
             tv = target_v[idx].flatten(2)  # (E, n, H W)
             win = runs.vision.flatten(2).unfold(1, n, 1)[:, 1 : phases + 1]  # (N, P, H W, n)
-            if n not in self._run_frame_norms:  # the same for every window of n steps: computed once
-                self._run_frame_norms[n] = win.pow(2).sum((2, 3))  # (N, P)
+            of, norms = self._run_frame_norms
+            if of is not runs.vision:  # another repertoire (ErrorRegression.subspace replaced)
+                norms = {}
+                self._run_frame_norms = (runs.vision, norms)
+            if n not in norms:  # the same for every window of n steps: computed once
+                norms[n] = win.pow(2).sum((2, 3))  # (N, P)
             sq = tv.pow(2).sum((1, 2))[:, None, None] - 2 * torch.einsum("end,ipdn->eip", tv, win)
-            score = score + we[:, 0, None, None] * (sq + self._run_frame_norms[n])
+            score = score + we[:, 0, None, None] * (sq + norms[n])
         k = min(self.config.proposal_candidates, num * phases)
         top = score.flatten(1).topk(k, largest=False).indices  # (E, k)
         prim, phase = top // phases, top % phases + 1  # primitive i and phase p: U_s = u_{i,p-1}

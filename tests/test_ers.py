@@ -672,7 +672,7 @@ def test_a_window_observing_frames_jumps_to_the_run_that_predicted_them(trained)
             torch.testing.assert_close(x[0].detach(), runs.internal[k][i, p - 1])
         torch.testing.assert_close(new_m[0], runs.motor[i, p - 1])
         torch.testing.assert_close(new_v, first_v)
-    assert set(ers._run_frame_norms) == {n}
+    assert ers._run_frame_norms[0] is runs.vision and set(ers._run_frame_norms[1]) == {n}
 
 
 def test_a_window_jumps_to_the_run_that_explains_its_observations(trained):
