@@ -643,8 +643,6 @@ class ErrorRegression:
         self.network = network
         self.config = config or ERSConfig()
         self.subspace = subspace
-        # n -> Σ of the runs' squared predicted frames over each window of n steps, for the runs named beside it
-        self._run_frame_norms: tuple[Tensor | None, dict[int, Tensor]] = (None, {})
         need = self.config.subspace_components
         if need:
             if subspace is None:
@@ -1006,14 +1004,10 @@ class ErrorRegression:
         if bool((we[:, 0] > 0).any()):
             tv = target_v[idx].flatten(2)  # (E, n, H W)
             win = runs.vision.flatten(2).unfold(1, n, 1)[:, 1 : phases + 1]  # (N, P, H W, n)
-            of, norms = self._run_frame_norms
-            if of is not runs.vision:  # another repertoire (ErrorRegression.subspace replaced)
-                norms = {}
-                self._run_frame_norms = (runs.vision, norms)
-            if n not in norms:  # the same for every window of n steps: computed once
-                norms[n] = win.pow(2).sum((2, 3))  # (N, P)
+            frame_sq = runs.vision.flatten(2).pow(2).sum(2)  # (N, T): each predicted frame's squared norm
+            win_sq = frame_sq.unfold(1, n, 1)[:, 1 : phases + 1].sum(2)  # (N, P): summed over each window
             sq = tv.pow(2).sum((1, 2))[:, None, None] - 2 * torch.einsum("end,ipdn->eip", tv, win)
-            score = score + we[:, 0, None, None] * (sq + norms[n])
+            score = score + we[:, 0, None, None] * (sq + win_sq)
         k = min(self.config.proposal_candidates, num * phases)
         top = score.flatten(1).topk(k, largest=False).indices  # (E, k)
         prim, phase = top // phases, top % phases + 1  # primitive i and phase p: U_s = u_{i,p-1}
@@ -1071,6 +1065,7 @@ class ErrorRegression:
         restart = self.restart_masks(w, params)
         observed = (w > 0).view(batch, 2, 1, 1)  # [:, 0] masks (B, H, W) frames, [:, 1] (B, D, S) codes
         feed_prediction = cfg.unobserved_first_input == "prediction"
+        kept_first = observed if feed_prediction else torch.ones_like(observed)  # first inputs a proposal keeps
         first_v, first_m = vision[:, 0], motor[:, 0]  # inputs of the window's first step
         start = 0
         optimizer: torch.optim.Adam | None = None
@@ -1103,9 +1098,8 @@ class ErrorRegression:
             clean_m = torch.where(observed[:, 1, None], target_m, 0.0)  # (B, n, D, S)
             moved = False
             if proposing is not None and s > 0 and n > 0:  # ERSConfig.proposals: jump to the repertoire?
-                kept = observed if feed_prediction else torch.ones_like(observed)  # first inputs to keep
                 first_v, first_m, jumped[:, t] = self.propose(
-                    params, first_v, first_m, s, clean_v, clean_m, w, proposing, kept, restart
+                    params, first_v, first_m, s, clean_v, clean_m, w, proposing, kept_first, restart
                 )
                 moved = bool(jumped[:, t].any())
             if optimizer is None or not cfg.keep_moments or moved:

@@ -651,7 +651,7 @@ def test_proposals_need_the_runs(trained):
 def test_a_window_observing_frames_jumps_to_the_run_that_predicted_them(trained):
     """ERS on vision: observing primitive 1's own predicted frames from phase p, a window warm-started in
     primitive 0 jumps to primitive 1's state at p, with primitive 1's predicted joints as its first motor input;
-    a second window of the same length (the runs' frame norms then come from the cache) jumps the same way."""
+    a second call on the same window jumps the same way (propose keeps no state between windows)."""
     net, vision, motor = trained
     rep = _repertoire(net, vision, motor)
     runs, i, p, n = rep.runs, 1, 3, 4
@@ -672,7 +672,6 @@ def test_a_window_observing_frames_jumps_to_the_run_that_predicted_them(trained)
             torch.testing.assert_close(x[0].detach(), runs.internal[k][i, p - 1])
         torch.testing.assert_close(new_m[0], runs.motor[i, p - 1])
         torch.testing.assert_close(new_v, first_v)
-    assert ers._run_frame_norms[0] is runs.vision and set(ers._run_frame_norms[1]) == {n}
 
 
 def test_a_window_jumps_to_the_run_that_explains_its_observations(trained):
