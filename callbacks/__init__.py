@@ -4,6 +4,6 @@ from callbacks.closed_loop_checkpoint import ClosedLoopCheckpoint
 from callbacks.ers_evaluation import ERSEvaluation
 from callbacks.generation_check import GenerationCheck
 from callbacks.initial_state_pca import InitialStatePCA
-from callbacks.time_budget import TimeBudgetSchedule
+from callbacks.schedule_guard import ScheduleCutWarning
 
-__all__ = ["ClosedLoopCheckpoint", "ERSEvaluation", "GenerationCheck", "InitialStatePCA", "TimeBudgetSchedule"]
+__all__ = ["ClosedLoopCheckpoint", "ERSEvaluation", "GenerationCheck", "InitialStatePCA", "ScheduleCutWarning"]

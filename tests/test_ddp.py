@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
 
-import torch
 from conftest import ROOT, tiny_args
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -55,33 +53,3 @@ def test_two_process_ddp_fit_validate_and_test(tmp_path, tiny_data_dir):
     expected |= {"val/gen/vision_mse", "val/pca/VS/silhouette", "train/loss"}
     assert expected <= scalars, sorted(expected - scalars)
     assert (runs[0] / "checkpoints" / "last.ckpt").is_file()
-
-
-def test_two_processes_stop_at_the_same_planned_epoch(tmp_path, tiny_data_dir):
-    """TimeBudgetSchedule under DDP: rank 0's plan is every rank's, so none waits for another's epoch."""
-    callback = {"class_path": "callbacks.TimeBudgetSchedule", "init_args": {"warmup_epochs": 3, "margin": 0.25}}
-    args = tiny_args(
-        tmp_path,
-        tiny_data_dir,
-        "--trainer.strategy",
-        "ddp",
-        "--trainer.devices",
-        "2",
-        "--trainer.max_epochs",
-        "2000",
-        "--trainer.max_time",
-        "00:00:00:08",
-        "--trainer.check_val_every_n_epoch",
-        "1000",
-        f"--trainer.callbacks+={json.dumps(callback)}",
-        "--test_after_fit",
-        "false",
-    )
-    proc = two_process_fit(tmp_path, args)
-    # rank 0's exit code alone would not show a rank that trained on alone and lost its peer
-    assert "Traceback" not in proc.stderr, proc.stderr[-3000:]
-    last = torch.load(next((tmp_path / "runs").rglob("last.ckpt")), weights_only=False)
-    planned = last["callbacks"]["TimeBudgetSchedule"]["planned"]
-    assert planned is not None and planned < 2000
-    assert last["epoch"] == planned - 1  # the last epoch trained is the plan's last
-    assert "`max_epochs=" + str(planned) + "` reached" in proc.stdout + proc.stderr
