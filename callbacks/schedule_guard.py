@@ -28,8 +28,8 @@ class ScheduleCutWarning(L.Callback):
             rank_zero_warn(
                 f"TRAINING WAS CUT SHORT: {trained} of the configured {planned} epochs ran before "
                 f"trainer.max_time{limit} stopped it, so the learning-rate schedule and the closed-loop phase did "
-                "not finish and the model depends on this machine's speed. Raise trainer.max_time (or set it to null) to train "
-                "the configured schedule."
+                "not finish and the model depends on this machine's speed. Raise trainer.max_time (or set it to null) "
+                "to train the configured schedule."
             )
         if trainer.logger is not None:
             trainer.logger.log_metrics({"train/schedule_completed": float(trained >= planned)}, trainer.global_step)
