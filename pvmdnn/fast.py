@@ -50,7 +50,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from pvmdnn.memory import keep_freed_memory
-from pvmdnn.network import LAYERS, PROPRIO_LAYERS, Rollout, State
+from pvmdnn.states import LAYERS, PROPRIO_LAYERS, Rollout, State
 
 A = 1.7159  # LeCun's tanh amplitude
 G = 4.0 / 3.0  # twice its slope: the stored state is ũ = 4u/3 and w = tanh(ũ/2) = 2σ(ũ) - 1 = v/A

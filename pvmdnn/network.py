@@ -30,69 +30,29 @@ Layer keys: ``VF, VM, VS`` (visual, maps (C, H, W)) and ``PF, PM, PS`` (proprioc
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
-from typing import Literal
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
 from pvmdnn.config import ProprioceptivePathwayConfig, VisualPathwayConfig
-
-VISUAL_LAYERS = ("VF", "VM", "VS")
-PROPRIO_LAYERS = ("PF", "PM", "PS")
-LAYERS = VISUAL_LAYERS + PROPRIO_LAYERS
-SLOW_LAYERS = ("VS", "PS")
-FAST_LAYERS = tuple(k for k in LAYERS if k not in SLOW_LAYERS)  # the layers below each pathway's slow one
-
-Mode = Literal["closed", "open", "vision_external", "motor_external"]
-MODES: tuple[str, ...] = ("closed", "open", "vision_external", "motor_external")
+from pvmdnn.fast import fast_rollout
+from pvmdnn.states import (  # noqa: F401  (re-exported: the names users import from pvmdnn.network)
+    FAST_LAYERS,
+    LAYERS,
+    MODES,
+    PROPRIO_LAYERS,
+    SLOW_LAYERS,
+    VISUAL_LAYERS,
+    Mode,
+    Rollout,
+    State,
+)
 
 
 def context_activation(u: Tensor) -> Tensor:
     """LeCun's recommended tanh, Eq. (2)/(4): v = 1.7159 tanh(2u/3)."""
     return 1.7159 * torch.tanh(u * (2.0 / 3.0))
-
-
-@dataclass
-class State:
-    """Internal states u and activations v (y) of every context layer at one time step."""
-
-    u: dict[str, Tensor]
-    v: dict[str, Tensor]
-
-    @classmethod
-    def from_internal(cls, u: dict[str, Tensor]) -> State:
-        """Initial state from u^0: activations are tanh(u^0), as in the paper."""
-        return cls(dict(u), {k: torch.tanh(x) for k, x in u.items()})
-
-    @property
-    def batch_size(self) -> int:
-        return next(iter(self.u.values())).shape[0]
-
-    def detach(self) -> State:
-        return State({k: x.detach() for k, x in self.u.items()}, {k: x.detach() for k, x in self.v.items()})
-
-
-@dataclass
-class Rollout:
-    """What a rollout returns.
-
-    Attributes:
-        vision: V_O^t predictions, (B, T, H, W) in (-1, 1); step t predicts frame t+1.
-        motor: P_O^t softmax predictions, (B, T, D, S).
-        motor_log: log P_O^t, (B, T, D, S) (numerically safe for the KL loss).
-        activations: recorded layer -> v over time, (B, T, *layer_shape).
-        internal: recorded layer -> u over time, (B, T, *layer_shape).
-        final: the state after the last step (to continue the rollout).
-    """
-
-    vision: Tensor
-    motor: Tensor
-    motor_log: Tensor
-    activations: dict[str, Tensor] = field(default_factory=dict)
-    internal: dict[str, Tensor] = field(default_factory=dict)
-    final: State | None = None
 
 
 def _leak(u: Tensor, drive: Tensor, tau: float) -> Tensor:
@@ -407,8 +367,6 @@ class PVMDNN(nn.Module):
         record = LAYERS if record == "all" else tuple(record)
         state = initial if isinstance(initial, State) else State.from_internal(initial)
         if self.impl == "fast":
-            from pvmdnn.fast import fast_rollout
-
             return fast_rollout(self, state, steps, vision_ext, motor_ext, vision, motor, record, beta)
         v_in, m_in = vision[:, 0], motor[:, 0]
         vis, mot_log = [], []

@@ -1,0 +1,61 @@
+"""The code layout: plain-PyTorch modules import no Lightning, and no module imports one that imports it back."""
+
+from __future__ import annotations
+
+import ast
+
+import pytest
+from conftest import ROOT
+
+PLAIN_TORCH = ["network.py", "fast.py", "states.py", "ers.py", "codec.py", "config.py", "recognition.py"]
+
+
+def imported_modules(path) -> set[str]:
+    """Every module a file imports, at the top or inside a function."""
+    names: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names |= {alias.name for alias in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module:
+            names.add(node.module)
+    return names
+
+
+@pytest.mark.parametrize("name", PLAIN_TORCH)
+def test_the_network_and_ers_import_no_lightning(name):
+    path = ROOT / "pvmdnn" / name
+    assert not {m for m in imported_modules(path) if m.split(".")[0] in ("lightning", "pytorch_lightning")}
+
+
+def project_graph() -> dict[str, set[str]]:
+    files = {
+        p: "pvmdnn." + ".".join(p.relative_to(ROOT / "pvmdnn").with_suffix("").parts)
+        for p in (ROOT / "pvmdnn").rglob("*.py")
+    }
+    modules = {m.removesuffix(".__init__") for m in files.values()}
+    graph = {}
+    for path, module in files.items():
+        module = module.removesuffix(".__init__")
+        graph[module] = {m for m in imported_modules(path) if m in modules and m != module}
+    return graph
+
+
+def test_no_import_cycles_among_the_package_modules():
+    graph = project_graph()
+    assert "pvmdnn.fast" in graph and "pvmdnn.network" in graph
+    # a package's __init__ re-exports its modules; cycles through it are Python's, not the design's
+    graph = {m: {d for d in deps if d != "pvmdnn"} for m, deps in graph.items() if m != "pvmdnn"}
+    state: dict[str, int] = {}
+
+    def visit(node: str, path: list[str]) -> None:
+        state[node] = 1
+        for dep in graph.get(node, ()):
+            if state.get(dep) == 1:
+                raise AssertionError("import cycle: " + " -> ".join([*path, node, dep]))
+            if dep not in state:
+                visit(dep, [*path, node])
+        state[node] = 2
+
+    for module in graph:
+        if module not in state:
+            visit(module, [])
