@@ -125,6 +125,21 @@ class SequenceDataModule(L.LightningDataModule):
         _ = self.train_data
         return {"low": self.codec.low, "high": self.codec.high, "units": self.codec.units, "width": self.codec.width}
 
+    def model_sizes(self) -> dict[str, Any]:
+        """The model arguments the data decides, by their ``PVMDNNModule`` names.
+
+        ``image_size``, ``num_joints``, ``softmax_units``, ``num_sequences`` and ``codec``: what
+        ``scripts/fit.py`` links from the data into the model, for building one from Python
+        (``PVMDNNModule(**dm.model_sizes(), ...)`` or ``PVMDNNModule.from_datamodule(dm, ...)``).
+        """
+        return {
+            "image_size": self.image_size,
+            "num_joints": self.num_joints,
+            "softmax_units": self.softmax_units,
+            "num_sequences": self.num_sequences,
+            "codec": self.codec_kwargs,
+        }
+
     @property
     def sequence_info(self) -> dict[str, list[str]]:
         """Names and gesture types of the training sequences (for plots and recognition)."""

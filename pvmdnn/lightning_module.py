@@ -80,8 +80,8 @@ class PVMDNNModule(L.LightningModule):
         num_sequences: Training sequences, one u^0 each (linked from the data).
         codec: Keyword arguments of :class:`~pvmdnn.codec.SoftmaxCodec` (linked from the data),
             used to decode predicted softmax codes to angles.
-        visual: Visual pathway sizes (Table 1 by default).
-        proprio: Proprioceptive pathway sizes (Table 1 by default).
+        visual: Visual pathway sizes (Table 1 by default); from Python a mapping of its fields is accepted too.
+        proprio: Proprioceptive pathway sizes (Table 1 by default); a mapping too.
         impl: ``"fast"`` or ``"reference"`` implementation of the equations.
         optimizer: Optimizer factory over the parameters (YAML ``class_path``/``init_args``);
             the paper: Adam, lr 0.001.
@@ -199,6 +199,10 @@ class PVMDNNModule(L.LightningModule):
         if image_log_every_n_epochs < 1:
             raise ValueError(f"model.image_log_every_n_epochs must be >= 1, got {image_log_every_n_epochs}")
         self.save_hyperparameters(ignore=["optimizer", "lr_scheduler"])
+        if isinstance(visual, dict):  # e.g. PVMDNNModule(..., visual={"channels": [4, 8, 12]}) from Python
+            visual = VisualPathwayConfig(**visual)
+        if isinstance(proprio, dict):
+            proprio = ProprioceptivePathwayConfig(**proprio)
         self.network = PVMDNN(image_size, num_joints, softmax_units, num_sequences, visual, proprio, impl)
         codec = dict(codec or {})
         codec.setdefault("units", softmax_units)
@@ -289,6 +293,20 @@ class PVMDNNModule(L.LightningModule):
         self.recognition_layers = layers
         self._recognition: dict[str, RecognitionTarget] | None = None
         self._subspace: StateSubspace | None = None  # for ers.subspace, from the training sequences at test start
+
+    @classmethod
+    def from_datamodule(cls, datamodule: Any, **kwargs: Any) -> PVMDNNModule:
+        """A module whose data-decided sizes come from ``datamodule.model_sizes()``.
+
+        ``PVMDNNModule.from_datamodule(dm, ers={"window": 30}, motor_weight=50.0)``: the image size,
+        joints, softmax units, number of training sequences and the codec are read from the data (as
+        ``scripts/fit.py`` links them), every other argument is given as for the constructor.
+        """
+        sizes = datamodule.model_sizes()
+        clash = sorted(set(sizes) & set(kwargs))
+        if clash:
+            raise ValueError(f"from_datamodule: {clash} come from the data; do not pass them")
+        return cls(**sizes, **kwargs)
 
     # ------------------------------------------------------------------ closed-loop pass
     @staticmethod
