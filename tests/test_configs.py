@@ -67,3 +67,14 @@ def test_quick_yaml_trains_a_fixed_schedule_in_epochs():
         assert "callbacks.ScheduleCutWarning" in callbacks  # a safety stop never cuts training silently
     (best,) = [c for c in quick.trainer.callbacks if c.class_path == "callbacks.ClosedLoopCheckpoint"]
     assert best.init_args.monitor == "train/epoch_loss"
+
+
+def test_the_configuration_reference_is_current():
+    """docs/configuration.md is made from the code's signatures and docstrings: a new key must show up there."""
+    import subprocess
+    import sys
+
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "config_reference.py"), "--check"], capture_output=True, text=True
+    )
+    assert proc.returncode == 0, proc.stderr
