@@ -389,17 +389,60 @@ def ers_segment_order(num_primitives: int, num_sequences: int, segments: int, rn
 class ImitationSimulator:
     """The scene, its renderer and the imitation controller.
 
+    :meth:`run` is the scripted imitation of the training data. The same control loop is
+    open for another learner policy (e.g. a network's predicted joints, ``scripts/imitate.py``):
+    :meth:`begin` an episode, then per control step k :meth:`observe` frame k and
+    :meth:`advance` the physics by one control period with the learner's elbow servo targets.
+
     Args:
         cfg: Generator settings.
+        stage_camera: Build the scene with the third-person stage camera
+            (:attr:`~datamodules.simulation.scene.SceneConfig.stage_camera`; the learner's
+            frames are the same either way).
     """
 
-    def __init__(self, cfg: PrimitiveConfig) -> None:
-        self.scene_cfg = cfg.scene_config()
+    def __init__(self, cfg: PrimitiveConfig, stage_camera: bool = False) -> None:
+        self.scene_cfg = dataclasses.replace(cfg.scene_config(), stage_camera=stage_camera)
         self.scene = TwoRobotScene(self.scene_cfg)
         self.renderer = FrameRenderer(self.scene.model, cfg.image_height, cfg.image_width)
+        self._demo_plan: np.ndarray | None = None
+        self._substeps = cfg.substeps
+
+    def begin(self, plan: np.ndarray, cfg: PrimitiveConfig) -> None:
+        """Start an episode: both robots at rest, the demonstrator at its plan's first posture.
+
+        Args:
+            plan: (L, 2) planned elbow angles in the learner's frame (degrees); the
+                demonstrator executes ``map_arms(plan)``.
+            cfg: Generator settings (mapping, home posture, control period).
+        """
+        self._demo_plan = map_arms(plan, cfg.mapping)
+        self._substeps = cfg.substeps
+        home = np.full(2, cfg.home_angle)
+        self.scene.reset(cfg.shoulder_angle, {"learner": home, "demo": self._demo_plan[0]})
+
+    def observe(self) -> np.ndarray:
+        """The learner's current frame, (H, W) float32 in [-1, 1] (the training data's preprocessing)."""
+        return self.renderer.render(self.scene.data)
+
+    def advance(self, k: int, learner_targets: np.ndarray) -> None:
+        """One control period from step k to k+1, moved by ``mj_step`` through the servos.
+
+        The learner's elbow servos hold ``learner_targets`` ([left, right], degrees) for the
+        period, while the demonstrator's targets follow its plan (linearly interpolated from
+        posture k to k+1).
+        """
+        if self._demo_plan is None:
+            raise RuntimeError("ImitationSimulator.advance before begin()")
+        scene, n_sub = self.scene, self._substeps
+        scene.set_targets("learner", "elbow", learner_targets)
+        a, b = self._demo_plan[k], self._demo_plan[k + 1]
+        for s in range(1, n_sub + 1):
+            scene.set_targets("demo", "elbow", a + (b - a) * (s / n_sub))
+            scene.step()
 
     def run(self, plan: np.ndarray, cfg: PrimitiveConfig) -> dict[str, np.ndarray]:
-        """Simulate one continuous episode.
+        """Simulate one continuous episode of the scripted imitation.
 
         Args:
             plan: (L, 2) planned elbow angles in the learner's frame (degrees); the
@@ -411,31 +454,30 @@ class ImitationSimulator:
             elbow angles, ``demo_joints`` (L, 2) the demonstrator's (its own left,
             right), both float32 degrees.
         """
-        scene, n_sub = self.scene, cfg.substeps
-        demo_plan = map_arms(plan, cfg.mapping)
+        scene = self.scene
         length = plan.shape[0]
         vision = np.empty((length, cfg.image_height, cfg.image_width), dtype=np.float32)
         joints = np.empty((length, 2), dtype=np.float32)
         demo = np.empty((length, 2), dtype=np.float32)
-        home = np.full(2, cfg.home_angle)
-        scene.reset(cfg.shoulder_angle, {"learner": home, "demo": demo_plan[0]})
+        self.begin(plan, cfg)
         for k in range(length):
-            vision[k] = self.renderer.render(scene.data)
+            vision[k] = self.observe()
             joints[k] = scene.angles("learner")
             demo[k] = scene.angles("demo")
             if k == length - 1:
                 break
             # imitation: hold the observed (mapped) demonstrator elbows as own targets
-            scene.set_targets("learner", "elbow", map_arms(demo[k], cfg.mapping))
-            a, b = demo_plan[k], demo_plan[k + 1]
-            for s in range(1, n_sub + 1):
-                scene.set_targets("demo", "elbow", a + (b - a) * (s / n_sub))
-                scene.step()
+            self.advance(k, scripted_imitation(demo[k], cfg))
         return {"vision": vision, "joints": joints, "demo_joints": demo}
 
     def close(self) -> None:
         """Free the renderer's GL context."""
         self.renderer.close()
+
+
+def scripted_imitation(demo_deg: np.ndarray, cfg: PrimitiveConfig) -> np.ndarray:
+    """The scripted learner's elbow servo targets: the observed demonstrator elbows, mapped to its own arms."""
+    return map_arms(demo_deg, cfg.mapping)
 
 
 _SIMULATOR: ImitationSimulator | None = None

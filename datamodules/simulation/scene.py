@@ -42,6 +42,8 @@ ROBOTS = ("learner", "demo")
 SIDES = ("left", "right")
 JOINTS = ("shoulder", "elbow")
 CAMERA = "learner_left_eye"
+STAGE_CAMERA = "stage"  # third-person view of both robots (only in a scene built with ``stage_camera``)
+STAGE_SIZE = (240, 320)  # (H, W) of the stage view
 ELBOW_RANGE_DEG = (0.0, 120.0)
 SHOULDER_RANGE_DEG = (0.0, 110.0)
 
@@ -76,6 +78,10 @@ class SceneConfig:
         shoulder_kp_scale: Shoulder servo stiffness relative to the elbow's (the
             shoulder carries the whole arm and should hold still).
         joint_damping: Passive joint damping of every hinge (N m s / rad).
+        stage_camera: Add the third-person camera :data:`STAGE_CAMERA` (behind the learner's
+            left shoulder, looking at both robots) and an offscreen buffer of :data:`STAGE_SIZE`,
+            for pictures of the live imitation. Off by default: the scene of the training data
+            (and so its cache key) stays as it is, and the learner's eye camera is the same either way.
     """
 
     image_height: int = 48
@@ -89,6 +95,7 @@ class SceneConfig:
     dampratio: float = 1.3
     shoulder_kp_scale: float = 5.0
     joint_damping: float = 0.05
+    stage_camera: bool = False
 
 
 def _f(*v: float) -> str:
@@ -143,6 +150,21 @@ def _robot_xml(robot: str, pos: tuple[float, float, float], yaw_deg: float) -> s
     </body>"""
 
 
+def _look_at_axes(pos: np.ndarray, target: np.ndarray) -> str:
+    """MJCF ``xyaxes`` of a camera at ``pos`` looking at ``target`` with the world z axis up."""
+    view = (target - pos) / np.linalg.norm(target - pos)
+    x_cam = np.cross(view, [0.0, 0.0, 1.0])  # camera looks along -z_cam; x_cam is image right
+    x_cam /= np.linalg.norm(x_cam)
+    return _f(*x_cam, *np.cross(x_cam, view))
+
+
+def _stage_camera_xml(cfg: SceneConfig) -> str:
+    """The third-person camera: behind and above the learner's left shoulder, aimed between the robots."""
+    pos = np.array([-1.0, -1.3, 1.1])
+    target = np.array([0.15, 0.5 * cfg.distance, 0.36])
+    return f'<camera name="{STAGE_CAMERA}" pos="{_f(*pos)}" xyaxes="{_look_at_axes(pos, target)}" fovy="40"/>'
+
+
 def build_scene_xml(cfg: SceneConfig | None = None) -> str:
     """Return the MJCF text of the two-robot scene.
 
@@ -171,6 +193,10 @@ def build_scene_xml(cfg: SceneConfig | None = None) -> str:
     xyaxes = _f(*x_cam, *y_cam)
     off_w = max(cfg.image_width, 64)
     off_h = max(cfg.image_height, 48)
+    stage = ""
+    if cfg.stage_camera:
+        off_h, off_w = max(off_h, STAGE_SIZE[0]), max(off_w, STAGE_SIZE[1])
+        stage = "\n    " + _stage_camera_xml(cfg)
     return f"""<mujoco model="pvmdnn_imitation">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{cfg.timestep:.6g}" integrator="implicitfast" gravity="0 0 -9.81">
@@ -207,7 +233,7 @@ def build_scene_xml(cfg: SceneConfig | None = None) -> str:
     <geom name="backdrop" type="box" pos="0 {cfg.distance + 0.9:.6g} 1" size="4 0.05 2" material="backdrop"/>
     {_robot_xml("learner", (0.0, 0.0, 0.0), 0.0)}
     {_robot_xml("demo", (0.0, cfg.distance, 0.0), 180.0)}
-    <camera name="{CAMERA}" pos="{_f(*eye)}" xyaxes="{xyaxes}" fovy="{cfg.fovy:.6g}"/>
+    <camera name="{CAMERA}" pos="{_f(*eye)}" xyaxes="{xyaxes}" fovy="{cfg.fovy:.6g}"/>{stage}
   </worldbody>
   <actuator>
     {chr(10).join("    " + a for a in actuators)}
