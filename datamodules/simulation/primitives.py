@@ -531,6 +531,53 @@ def simulate_training(cfg: PrimitiveConfig) -> dict[str, np.ndarray]:
     }
 
 
+def test_segment_orders(cfg: PrimitiveConfig) -> np.ndarray:
+    """Primitive indices (into ``cfg.names``) of the ERS test sequences' segments.
+
+    Returns:
+        (num_test_sequences, test_segments) int64, the seeded permutation of :func:`simulate_test`.
+    """
+    rng_order = _test_generators(cfg)[0]
+    return ers_segment_order(len(cfg.names), cfg.num_test_sequences, cfg.test_segments, rng_order)
+
+
+def _test_generators(cfg: PrimitiveConfig) -> tuple[np.random.Generator, ...]:
+    """The test set's random generators: segment order, time warps, joint noise (from ``cfg.seed``)."""
+    return tuple(np.random.default_rng(s) for s in np.random.SeedSequence(cfg.seed).spawn(3))
+
+
+def sequence_plan(
+    segments: np.ndarray | list[int], cfg: PrimitiveConfig, rng: np.random.Generator, time_jitter: float | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """The demonstrator's plan of primitives performed one after the other through the home posture.
+
+    Each segment is a primitive's trajectory (``length`` steps after its home frame) under a
+    smooth random time warp (:func:`time_warp`); the sequence starts with one home frame.
+
+    Args:
+        segments: Primitive indices into ``cfg.names``.
+        cfg: Generator settings.
+        rng: Draws the time warps, one per segment in order.
+        time_jitter: Std of the time warps (steps); ``None``: ``cfg.time_jitter``.
+
+    Returns:
+        ``plan`` (1 + len(segments) * length, 2) planned elbow angles in the learner's frame
+        (degrees) and ``labels`` (same length,) the primitive index of every step (the home
+        frame belongs to the first segment).
+    """
+    prims = [Primitive.parse(n) for n in cfg.names]
+    jitter = cfg.time_jitter if time_jitter is None else float(time_jitter)
+    seg_len = cfg.length
+    labels = np.empty(1 + len(segments) * seg_len, dtype=np.int64)
+    parts = [np.full((1, 2), cfg.home_angle)]
+    labels[0] = segments[0]
+    for j, p in enumerate(segments):
+        tau = time_warp(seg_len, jitter, rng)
+        parts.append(primitive_targets(prims[p], cfg, tau[1:]))
+        labels[1 + j * seg_len : 1 + (j + 1) * seg_len] = p
+    return np.concatenate(parts), labels
+
+
 def simulate_test(cfg: PrimitiveConfig) -> dict[str, np.ndarray]:
     """Simulate the ERS test sequences (concatenated, time-warped, with noisy joints).
 
@@ -540,25 +587,18 @@ def simulate_test(cfg: PrimitiveConfig) -> dict[str, np.ndarray]:
     sim = get_simulator(cfg)
     names = cfg.names
     prims = [Primitive.parse(n) for n in names]
-    seq = np.random.SeedSequence(cfg.seed)
-    rng_order, rng_warp, rng_noise = (np.random.default_rng(s) for s in seq.spawn(3))
+    rng_order, rng_warp, rng_noise = _test_generators(cfg)
     order = ers_segment_order(len(names), cfg.num_test_sequences, cfg.test_segments, rng_order)
-    seg_len = cfg.length
-    total = 1 + cfg.test_segments * seg_len
     out: dict[str, list[np.ndarray]] = {k: [] for k in ("vision", "joints", "demo_joints", "targets")}
-    labels = np.empty((len(order), total), dtype=np.int64)
-    for i, segs in enumerate(order):
-        parts = [np.full((1, 2), cfg.home_angle)]
-        labels[i, 0] = segs[0]
-        for j, p in enumerate(segs):
-            tau = time_warp(seg_len, cfg.time_jitter, rng_warp)
-            parts.append(primitive_targets(prims[p], cfg, tau[1:]))
-            labels[i, 1 + j * seg_len : 1 + (j + 1) * seg_len] = p
-        plan = np.concatenate(parts)
+    labels = []
+    for segs in order:
+        plan, seq_labels = sequence_plan(segs, cfg, rng_warp)
+        labels.append(seq_labels)
         r = sim.run(plan, cfg)
         for k in ("vision", "joints", "demo_joints"):
             out[k].append(r[k])
         out["targets"].append(plan.astype(np.float32))
+    labels = np.stack(labels)
     clean = np.stack(out["joints"])
     noisy = clean + rng_noise.normal(0.0, cfg.noise_std, size=clean.shape) if cfg.noise_std > 0 else clean
     noisy = np.clip(noisy, cfg.codec_low, cfg.codec_high).astype(np.float32)
