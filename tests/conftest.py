@@ -26,6 +26,7 @@ def load_script(name: str):
     """scripts/<name>.py imported as a module (the scripts are not a package)."""
     spec = importlib.util.spec_from_file_location(f"script_{name}", ROOT / "scripts" / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses in a script look their module up there
     spec.loader.exec_module(module)
     return module
 
