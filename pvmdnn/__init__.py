@@ -11,9 +11,13 @@ from pvmdnn.network import (
     VisualPathway,
     prediction_errors,
 )
+from pvmdnn.online_ers import OnlineEntrainment, OnlineERS, OnlineStep
 
 __all__ = [
     "MODES",
+    "OnlineERS",
+    "OnlineEntrainment",
+    "OnlineStep",
     "PVMDNN",
     "ProprioceptivePathway",
     "ProprioceptivePathwayConfig",

@@ -62,6 +62,7 @@ Design choices (documented deviations / specifics):
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, fields, replace
 from typing import Literal
@@ -211,6 +212,19 @@ class ERSConfig:
             their observed modality enters. Same format as ``start_intentions``. Not in the
             paper; default ``False``.
         proposal_candidates: How many screened candidates to roll out at each window, >= 1.
+        stop_error: Convergence-aware ERS, not in the paper: an element stops its window's updates once
+            its window error per observed step, E / n, is below this value (checked before each update
+            after the first, so at least one runs and ``iterations`` is the most). Either one value for
+            every condition or a mapping modality -> value (``{vision: 2.0, motor: 0.05}``; a modality
+            left out: 0). 0 (default): never. Elements that stop are frozen (no update, no Adam moment
+            change) and dropped from the window's rollouts, so the others run on as if alone.
+        stop_improvement: The relative test of convergence-aware ERS: an element stops once E improved
+            by at most this fraction over the last ``stop_patience`` updates,
+            E^(i-k) - E^(i) <= stop_improvement · E^(i-k). Same format as ``stop_error``; 0 (default): never.
+        stop_patience: k of ``stop_improvement``, >= 1.
+        budget_ms: Anytime ERS, not in the paper: the most wall time, in milliseconds, of one time step's
+            window optimisation (with its proposals): the updates stop once it is spent, after at least
+            one. The clock is :class:`ErrorRegression`'s ``clock``. ``None`` (default): no budget.
     """
 
     window: int = 30
@@ -232,6 +246,10 @@ class ERSConfig:
     start_intentions: bool | dict[str, bool] = False
     proposals: bool | dict[str, bool] = False
     proposal_candidates: int = 4
+    stop_error: float | dict[str, float] = 0.0
+    stop_improvement: float | dict[str, float] = 0.0
+    stop_patience: int = 5
+    budget_ms: float | None = None
 
     def __post_init__(self) -> None:
         self.window = _integer_at_least("ers.window (W)", self.window, 1)
@@ -281,6 +299,12 @@ class ERSConfig:
         self.start_intentions = self._per_modality("ers.start_intentions", self.start_intentions, self._flag)
         self.proposals = self._per_modality("ers.proposals", self.proposals, self._flag)
         self.proposal_candidates = _integer_at_least("ers.proposal_candidates", self.proposal_candidates, 1)
+        self.stop_error = self._per_modality("ers.stop_error", self.stop_error, self._non_negative)
+        self.stop_improvement = self._per_modality("ers.stop_improvement", self.stop_improvement, self._non_negative)
+        self.stop_patience = _integer_at_least("ers.stop_patience", self.stop_patience, 1)
+        if self.budget_ms is not None:
+            _check_positive("ers.budget_ms", self.budget_ms)
+            self.budget_ms = float(self.budget_ms)
         if self.unobserved_first_input not in ("prediction", "observation"):
             raise ValueError(
                 f"ers.unobserved_first_input must be 'prediction' or 'observation', got {self.unobserved_first_input!r}"
@@ -301,6 +325,12 @@ class ERSConfig:
         if not isinstance(value, bool):
             raise ValueError(f"{key} must be true or false, got {value!r}")
         return value
+
+    @staticmethod
+    def _non_negative(key: str, value: object) -> float:
+        if not (_is_number(value) and math.isfinite(value) and value >= 0):
+            raise ValueError(f"{key} must be a finite number >= 0, got {value!r}")
+        return float(value)
 
     @staticmethod
     def _start(key: str, value: object) -> str:
@@ -378,6 +408,23 @@ class ERSConfig:
             return self.proposals.get(modality, False)
         return self.proposals
 
+    def stop_error_for(self, modality: str) -> float:
+        """``stop_error`` of ``modality``'s condition (0: no absolute test)."""
+        if isinstance(self.stop_error, dict):
+            return self.stop_error.get(modality, 0.0)
+        return self.stop_error
+
+    def stop_improvement_for(self, modality: str) -> float:
+        """``stop_improvement`` of ``modality``'s condition (0: no relative test)."""
+        if isinstance(self.stop_improvement, dict):
+            return self.stop_improvement.get(modality, 0.0)
+        return self.stop_improvement
+
+    @property
+    def stops_early(self) -> bool:
+        """Whether some condition may stop its iterations early, per element (``stop_error``, ``stop_improvement``)."""
+        return any(self.stop_error_for(m) > 0 or self.stop_improvement_for(m) > 0 for m in MODALITIES)
+
     @property
     def uses_proposals(self) -> bool:
         """Whether some condition uses ``proposals`` (and so needs the training primitives' runs)."""
@@ -437,6 +484,9 @@ class ERSResult:
         final_window_initial: The optimised U_s of the last window, layer -> (B, *shape).
         proposal_accepted: Where the window jumped to a state of the repertoire
             (``ERSConfig.proposals``), (B, T') bool; ``None`` for entrainment.
+        iterations: The Adam updates of each step's window, (B, T') long: ``ERSConfig.iterations``,
+            or fewer where convergence-aware ERS stopped an element or the time budget ran out;
+            0 at t = 0, where the window is empty. ``None`` for entrainment.
     """
 
     vision: Tensor
@@ -452,6 +502,7 @@ class ERSResult:
     window_start: Tensor | None = None
     final_window_initial: dict[str, Tensor] | None = None
     proposal_accepted: Tensor | None = None
+    iterations: Tensor | None = None
 
     def select(self, index: int | slice | Tensor) -> ERSResult:
         """The result of a subset of the batch (e.g. one condition of a mixed batch)."""
@@ -591,6 +642,109 @@ class IntentionMixture:
         return {k: x + (pi @ self.intentions[k]).view_as(x) for k, x in u.items()}
 
 
+class ElementAdam:
+    """Adam over batched leaves (dim 0: batch element b) whose elements can be frozen one by one.
+
+    For convergence-aware ERS (``ERSConfig.stop_error``, ``stop_improvement``). Every leaf keeps a step
+    count per element, so an element frozen while others go on continues, under ``ERSConfig.keep_moments``,
+    exactly as if it had run alone. An update of every element is :class:`torch.optim.Adam`'s (its
+    single-tensor path, the CPU default) element for element; a frozen element's state and moments stay
+    as they are.
+
+    Args:
+        params: Leaves, each (B, ...).
+        lr: Learning rate.
+        betas: (β1, β2).
+        eps: Adam's ε.
+    """
+
+    def __init__(self, params: Sequence[Tensor], lr: float, betas: tuple[float, float], eps: float = 1e-8) -> None:
+        self.params = list(params)
+        self.lr, self.betas, self.eps = float(lr), tuple(betas), float(eps)
+        self.state: list[dict[str, Tensor]] = [{} for _ in self.params]
+
+    def zero_grad(self, set_to_none: bool = True) -> None:
+        for p in self.params:
+            p.grad = None
+
+    @torch.no_grad()
+    def step(self, active: Tensor | None = None) -> None:
+        """One update of the elements where ``active`` (B,) bool is set (every element if ``None``).
+
+        Leaves without a gradient are skipped, as by :class:`torch.optim.Adam`.
+        """
+        beta1, beta2 = self.betas
+        for p, state in zip(self.params, self.state):
+            if p.grad is None:
+                continue
+            grad = p.grad
+            if not state:
+                state["step"] = torch.zeros(p.shape[0], dtype=torch.float64)  # per element, on the CPU
+                state["exp_avg"] = torch.zeros_like(p)
+                state["exp_avg_sq"] = torch.zeros_like(p)
+            exp_avg, exp_avg_sq, steps = state["exp_avg"], state["exp_avg_sq"], state["step"]
+            on = torch.ones(p.shape[0], dtype=torch.bool) if active is None else active.cpu()
+            if not bool(on.any()):
+                continue
+            steps[on] += 1
+            shape = (-1,) + (1,) * (p.dim() - 1)
+            if bool(on.all()):
+                exp_avg.lerp_(grad, 1 - beta1)
+                exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
+            else:
+                rows = on.to(p.device).view(shape)
+                exp_avg.copy_(torch.where(rows, exp_avg.lerp(grad, 1 - beta1), exp_avg))
+                exp_avg_sq.copy_(
+                    torch.where(rows, exp_avg_sq.mul(beta2).addcmul_(grad, grad, value=1 - beta2), exp_avg_sq)
+                )
+            for count in steps[on].unique().tolist():  # one group of elements per step count
+                group = on & (steps == count)
+                step_size = self.lr / (1 - beta1**count)
+                denom = (exp_avg_sq.sqrt() / (1 - beta2**count) ** 0.5).add_(self.eps)
+                if bool(group.all()):
+                    p.addcdiv_(exp_avg, denom, value=-step_size)
+                else:
+                    p.copy_(torch.where(group.to(p.device).view(shape), p.addcdiv(exp_avg, denom, value=-step_size), p))
+
+
+@dataclass
+class _Carry:
+    """What ERS carries from one time step to the next (the loop state of :meth:`ErrorRegression.run`).
+
+    Built by :meth:`ErrorRegression.begin`, advanced by :meth:`ErrorRegression.advance`.
+    """
+
+    w: Tensor  # (w_V, w_P) per element, (B, 2)
+    params: dict[str, Tensor]  # the leaves U_s, layer -> (B, *shape)
+    coords: dict[str, SubspaceCoordinates]
+    mixture: IntentionMixture | None
+    grad_masks: dict[str, Tensor]
+    start_masks: dict[str, Tensor]
+    restart: dict[str, Tensor]
+    observed: Tensor  # (B, 2, 1, 1) bool
+    kept_first: Tensor  # (B, 2, 1, 1) bool: the first inputs a proposal keeps
+    proposing: Tensor | None  # (B,) bool, or None without ERSConfig.proposals
+    first_v: Tensor  # the window's first inputs, (B, H, W)
+    first_m: Tensor  # (B, D, S)
+    start: int = 0
+    optimizer: torch.optim.Optimizer | ElementAdam | None = None
+    prev: Rollout | None = None  # the previous step's optimised trajectory
+
+
+@dataclass
+class _StepOutput:
+    """One ERS time step: the optimised window continued one step, and what the result records of it."""
+
+    rollout: Rollout  # n + 1 steps, every layer recorded: entry n predicts frame t+1
+    u_s: dict[str, Tensor]  # the optimised U_s in full
+    window_error: Tensor  # (B,), 0 for an empty window
+    window_error_initial: Tensor
+    window_vision_error: Tensor
+    window_motor_error: Tensor
+    jumped: Tensor  # (B,) bool
+    iterations: Tensor  # (B,) long
+
+
 ProgressFn = Callable[[int, int, Tensor], None]
 
 
@@ -634,15 +788,23 @@ class ErrorRegression:
         subspace: The principal directions for ``config.subspace`` (e.g.
             :meth:`StateSubspace.from_network` on the training sequences); required when the
             config names a subspace, ignored otherwise.
+        clock: Seconds, for ``config.budget_ms`` (injectable, e.g. a fake clock in tests).
 
     Raises:
         ValueError: If ``config.subspace`` names layers or more components than ``subspace`` holds.
     """
 
-    def __init__(self, network: PVMDNN, config: ERSConfig | None = None, subspace: StateSubspace | None = None) -> None:
+    def __init__(
+        self,
+        network: PVMDNN,
+        config: ERSConfig | None = None,
+        subspace: StateSubspace | None = None,
+        clock: Callable[[], float] = time.perf_counter,
+    ) -> None:
         self.network = network
         self.config = config or ERSConfig()
         self.subspace = subspace
+        self.clock = clock
         need = self.config.subspace_components
         if need:
             if subspace is None:
@@ -874,7 +1036,7 @@ class ErrorRegression:
     def optimise_window(
         self,
         params: dict[str, Tensor],
-        optimizer: torch.optim.Optimizer,
+        optimizer: torch.optim.Optimizer | ElementAdam,
         start: int,
         vision_in: Tensor,
         motor_in: Tensor,
@@ -885,12 +1047,19 @@ class ErrorRegression:
         grad_masks: dict[str, Tensor] | None = None,
         coords: dict[str, SubspaceCoordinates] | None = None,
         mixture: IntentionMixture | None = None,
-    ) -> Tensor:
-        """``config.iterations`` Adam updates of the window's initial states U_s (in place).
+        started: float | None = None,
+    ) -> tuple[Tensor, Tensor]:
+        """Up to ``config.iterations`` Adam updates of the window's initial states U_s (in place).
+
+        Every element gets ``config.iterations`` updates unless convergence-aware ERS stops it earlier
+        (``ERSConfig.stop_error``, ``stop_improvement``: the test runs on the window error E^(i) of the
+        states before update i, for i >= 1, so at least one update runs; a stopped element is frozen and
+        left out of the later rollouts) or the time budget is spent (``ERSConfig.budget_ms``: checked
+        after each update against ``started``, every element stops).
 
         Args:
             params: Leaf tensors U_s, layer -> (B, *shape), requiring grad, owned by ``optimizer``.
-            optimizer: The Adam over ``params``.
+            optimizer: The Adam over ``params``; an :class:`ElementAdam` where elements may stop early.
             start: Window start s (s = 0 derives the activations as tanh(U_0)).
             vision_in: First visual input, (B, 1, H, W).
             motor_in: First proprioceptive input, (B, 1, D, S).
@@ -905,48 +1074,93 @@ class ErrorRegression:
             mixture: The weights over the learned intentions (owned by ``optimizer`` too), for a
                 window at the sequence start (``ERSConfig.start_intentions``); they stay apart from
                 ``params``, which hold U_0^free.
+            started: The clock's reading when the time step began, for ``ERSConfig.budget_ms``
+                (default: now).
 
         Returns:
-            The window error E before the first update, (B,).
+            The window error E before the first update, (B,), and the updates each element ran, (B,) long.
         """
         net, cfg = self.network, self.config
-        n = target_v.shape[1]
-        before = target_v.new_zeros(target_v.shape[0])
+        batch, n = target_v.shape[:2]
+        before = target_v.new_zeros(batch)
+        count = torch.zeros(batch, dtype=torch.long, device=target_v.device)
         coords = coords or {}
         base = {k: params[k].detach().clone() for k in coords}  # U_s^warm
+        stopping = cfg.stops_early
+        active = torch.ones(batch, dtype=torch.bool, device=target_v.device)  # elements still updated
+        if stopping:
+            if not isinstance(optimizer, ElementAdam):
+                raise TypeError(
+                    "ers.stop_error / ers.stop_improvement freeze elements one by one: pass an ElementAdam "
+                    f"(ErrorRegression.make_optimizer), not {type(optimizer).__name__}"
+                )
+            names = self.condition_names(w)
+            floor = w.new_tensor([cfg.stop_error_for(m) for m in names]) * n  # E < floor: E / n < stop_error
+            rel = w.new_tensor([cfg.stop_improvement_for(m) for m in names])  # (B,)
+            history = target_v.new_full((cfg.iterations, batch), math.inf)  # E^(i) per element
+        if cfg.budget_ms is not None and started is None:
+            started = self.clock()
         for i in range(cfg.iterations):
             optimizer.zero_grad(set_to_none=True)
             u = self._start_states(params, base, coords, mixture)
-            r = net.rollout(self._window_state(u, start), n, "closed", vision_in, motor_in)
-            e = self._window_error(r, n, target_v, target_m, w)
+            idx = None if not stopping or bool(active.all()) else active.nonzero().flatten()  # (A,)
+            if idx is None:
+                r = net.rollout(self._window_state(u, start), n, "closed", vision_in, motor_in)
+                e = self._window_error(r, n, target_v, target_m, w)
+            else:  # only the elements still updated: (A, ...)
+                state = self._window_state({k: x[idx] for k, x in u.items()}, start)
+                r = net.rollout(state, n, "closed", vision_in[idx], motor_in[idx])
+                e = self._window_error(r, n, target_v[idx], target_m[idx], w[idx])
             if i == 0:
                 before = e.detach()
-            loss = e.sum()  # summed over the batch: per-element gradients
+            keep = None  # which of the rolled-out elements go on, where some stop now
+            if stopping:
+                e_all = e.detach() if idx is None else e.new_full((batch,), math.inf).index_copy(0, idx, e.detach())
+                history[i] = e_all
+                if i > 0:
+                    done = e_all < floor
+                    if i >= cfg.stop_patience:
+                        old = history[i - cfg.stop_patience]
+                        done |= (rel > 0) & (old - e_all <= rel * old)
+                    done &= active
+                    if bool(done.any()):
+                        active = active & ~done
+                        if not bool(active.any()):
+                            break
+                        keep = ~done if idx is None else ~done[idx]
+            loss = e.sum() if keep is None else e[keep].sum()  # summed over the batch: per-element gradients
             if cfg.subspace_prior > 0 and coords:
-                loss = loss + cfg.subspace_prior * self.nearest_state_penalty(u, coords).sum()
+                penalty = self.nearest_state_penalty(u, coords)  # (B,)
+                loss = loss + cfg.subspace_prior * (penalty.sum() if bool(active.all()) else penalty[active].sum())
             loss.backward()
             if grad_masks:
                 for k, m in grad_masks.items():
                     if params[k].grad is not None:
                         params[k].grad.mul_(m)
             for k, c in coords.items():
-                keep = c.columns if not grad_masks or k not in grad_masks else c.columns * grad_masks[k].view(-1, 1)
-                c.z.grad.mul_(keep)
+                keep_z = c.columns if not grad_masks or k not in grad_masks else c.columns * grad_masks[k].view(-1, 1)
+                c.z.grad.mul_(keep_z)
             try:
-                optimizer.step()
+                if stopping:
+                    optimizer.step(active)
+                else:
+                    optimizer.step()
             except RuntimeError as exc:  # e.g. lr / (1 - β1^k) overflowing float32
                 raise ERSDivergenceError(
                     step,
                     f"ERS diverged at time step t={step} (window start s={start}), iteration {i}: "
                     f"the Adam update failed ({exc}); lower ers.lr (now {cfg.lr})",
                 ) from exc
+            count += active.long()
+            if cfg.budget_ms is not None and (self.clock() - started) * 1000.0 >= cfg.budget_ms:
+                break  # anytime ERS: the time step's budget is spent
         if coords:
             with torch.no_grad():
                 u = self._start_states(params, base, coords)
                 for k, c in coords.items():
                     params[k].copy_(u[k])
                     c.z.zero_()
-        return before
+        return before, count
 
     def propose(
         self,
@@ -1046,122 +1260,180 @@ class ErrorRegression:
         jumped[rows] = True
         return first_v, first_m, jumped
 
-    def _run(
-        self, vision: Tensor, motor: Tensor, steps: int, w: Tensor, record: tuple[str, ...], progress: ProgressFn | None
-    ) -> ERSResult:
+    def make_optimizer(self, leaves: Sequence[Tensor]) -> torch.optim.Adam | ElementAdam:
+        """The Adam of a time step's window: an :class:`ElementAdam` where elements may stop early."""
+        cfg = self.config
+        if cfg.stops_early:
+            return ElementAdam(leaves, cfg.lr, cfg.betas)
+        return torch.optim.Adam(leaves, lr=cfg.lr, betas=cfg.betas)
+
+    def begin(self, first_v: Tensor, first_m: Tensor, w: Tensor) -> _Carry:
+        """The loop state of ERS before time step 0.
+
+        Args:
+            first_v: The observed frame 0, (B, H, W) (the home position).
+            first_m: Its softmax code, (B, D, S).
+            w: (w_V, w_P) per element, (B, 2).
+        """
         net, cfg = self.network, self.config
-        batch = vision.shape[0]
-        big_w = cfg.window
+        batch = first_v.shape[0]
         # Leaf tensors U_s (layer -> (B, *shape)): the only thing the optimiser touches.
         optimised = cfg.optimised_layers
         params = {
             k: x.detach().clone().requires_grad_(k in optimised) for k, x in net.neutral_initial_internal(batch).items()
         }
-        coords = self.subspace_coordinates(w, params)  # layers moved within their subspace (ERSConfig.subspace)
-        mixture = self.intention_mixture(w, params)  # weights over the learned intentions at s = 0, or None
-        grad_masks = self.layer_masks(w, params)  # windows that slide (s > 0)
-        start_masks = self.layer_masks(w, params, at_start=True)  # windows at the sequence start (s = 0)
-        # Layers restarted from neutral at every window start (ERSConfig.unoptimised_start): (B, 1, ...) 0/1 to keep.
-        restart = self.restart_masks(w, params)
         observed = (w > 0).view(batch, 2, 1, 1)  # [:, 0] masks (B, H, W) frames, [:, 1] (B, D, S) codes
         feed_prediction = cfg.unobserved_first_input == "prediction"
-        kept_first = observed if feed_prediction else torch.ones_like(observed)  # first inputs a proposal keeps
-        first_v, first_m = vision[:, 0], motor[:, 0]  # inputs of the window's first step
-        start = 0
-        optimizer: torch.optim.Adam | None = None
-        prev: Rollout | None = None  # the previous step's optimised trajectory
+        proposing = None  # (B,) bool: the elements whose condition uses ERSConfig.proposals
+        if cfg.uses_proposals:
+            proposing = torch.tensor([cfg.proposals_for(m) for m in self.condition_names(w)], device=first_v.device)
+        return _Carry(
+            w=w,
+            params=params,
+            coords=self.subspace_coordinates(w, params),  # layers moved within their subspace (ERSConfig.subspace)
+            mixture=self.intention_mixture(w, params),  # weights over the learned intentions at s = 0, or None
+            grad_masks=self.layer_masks(w, params),  # windows that slide (s > 0)
+            start_masks=self.layer_masks(w, params, at_start=True),  # windows at the sequence start (s = 0)
+            # Layers restarted from neutral at every window start (ERSConfig.unoptimised_start): (B, 1, ...) 0/1.
+            restart=self.restart_masks(w, params),
+            observed=observed,
+            kept_first=observed if feed_prediction else torch.ones_like(observed),
+            proposing=proposing,
+            first_v=first_v,
+            first_m=first_m,
+        )
+
+    def advance(self, c: _Carry, t: int, frames_v: Tensor, frames_m: Tensor) -> _StepOutput:
+        """ERS time step t (``c`` updated in place), under autograd with the network's weights frozen.
+
+        Args:
+            c: The loop state (:meth:`begin`), after time steps 0..t-1.
+            t: The time step.
+            frames_v: The observed frames s..t of the window, s = max(0, t - W), (B, n+1, H, W).
+            frames_m: Their softmax codes, (B, n+1, D, S).
+
+        Raises:
+            ERSDivergenceError: If the loss, U_{t-W} or the predictions become NaN/inf.
+        """
+        net, cfg = self.network, self.config
+        started = self.clock() if cfg.budget_ms is not None else None
+        s = max(0, t - cfg.window)
+        n = t - s
+        if frames_v.shape[1] != n + 1 or frames_m.shape[1] != n + 1:
+            raise ValueError(
+                f"ERS time step t={t} needs frames {s}..{t}, got {frames_v.shape[1]} / {frames_m.shape[1]}"
+            )
+        batch = c.w.shape[0]
+        if s != c.start:  # slide by one: warm-start from the state after step s-1 = the old start
+            assert c.prev is not None and s == c.start + 1
+            with torch.no_grad():
+                for k, p in c.params.items():
+                    p.copy_(c.prev.internal[k][:, 0])
+                    if k in c.restart:
+                        p.mul_(c.restart[k])  # u = 0 where the condition does not optimise k
+                c.first_v, c.first_m = frames_v[:, 0], frames_m[:, 0]
+                if cfg.unobserved_first_input == "prediction":
+                    c.first_v = torch.where(c.observed[:, 0], c.first_v, c.prev.vision[:, 0])
+                    c.first_m = torch.where(c.observed[:, 1], c.first_m, c.prev.motor[:, 0])
+            c.start = s
+        start_mixture = c.mixture if s == 0 else None  # the intentions serve the sequence-start windows only
+        target_v, target_m = frames_v[:, 1:], frames_m[:, 1:]  # frames s+1..t
+        clean_v = torch.where(c.observed[:, 0, None], target_v, 0.0)  # (B, n, H, W)
+        clean_m = torch.where(c.observed[:, 1, None], target_m, 0.0)  # (B, n, D, S)
+        jumped = torch.zeros(batch, dtype=torch.bool, device=c.w.device)
+        moved = False
+        if c.proposing is not None and s > 0 and n > 0:  # ERSConfig.proposals: jump to the repertoire?
+            c.first_v, c.first_m, jumped = self.propose(
+                c.params, c.first_v, c.first_m, s, clean_v, clean_m, c.w, c.proposing, c.kept_first, c.restart
+            )
+            moved = bool(jumped.any())
+        if c.optimizer is None or not cfg.keep_moments or moved:
+            leaves = [c.params[k] for k in cfg.optimised_layers] + [x.z for x in c.coords.values()]
+            if start_mixture is not None:
+                leaves.append(start_mixture.logits)
+            c.optimizer = self.make_optimizer(leaves)
+        v_in, m_in = c.first_v.unsqueeze(1), c.first_m.unsqueeze(1)  # (B, 1, H, W), (B, 1, D, S)
+        err0 = c.w.new_zeros(batch)
+        iterations = torch.zeros(batch, dtype=torch.long, device=c.w.device)
+        if n > 0:
+            err0, iterations = self.optimise_window(
+                c.params,
+                c.optimizer,
+                s,
+                v_in,
+                m_in,
+                clean_v,
+                clean_m,
+                c.w,
+                t,
+                grad_masks=c.start_masks if s == 0 else c.grad_masks,
+                coords=c.coords,
+                mixture=start_mixture,
+                started=started,
+            )
+        err, err_v, err_p = (c.w.new_zeros(batch) for _ in range(3))
+        with torch.no_grad():
+            # The optimised window, continued one step: output n predicts frame t+1.
+            u_s = c.params if start_mixture is None else start_mixture.add_to(c.params)  # U_s in full
+            r = net.rollout(self._window_state(u_s, s), n + 1, "closed", v_in, m_in, record="all")
+            if n > 0:
+                err = self._window_error(r, n, clean_v, clean_m, c.w)
+                window = Rollout(r.vision[:, :n], r.motor[:, :n], r.motor_log[:, :n])
+                err_v, err_p = prediction_errors(window, target_v, target_m)  # unweighted
+            finite = torch.stack(
+                [
+                    torch.isfinite(err).all(),
+                    torch.isfinite(err0).all(),
+                    torch.isfinite(r.vision[:, -1]).all(),
+                    torch.isfinite(r.motor_log[:, -1]).all(),
+                    *(torch.isfinite(p).all() for p in c.params.values()),
+                ]
+            )
+            if not bool(finite.all()):
+                what = [
+                    "window error after optimisation",
+                    "window error before optimisation",
+                    "visual prediction",
+                    "proprioceptive prediction",
+                    *(f"U_{{t-W}}[{k}]" for k in c.params),
+                ]
+                bad = [name for name, ok in zip(what, finite.tolist()) if not ok]
+                raise ERSDivergenceError(
+                    t,
+                    f"ERS diverged at time step t={t} (window start s={s}): non-finite "
+                    f"{', '.join(bad)}; lower ers.lr (now {cfg.lr}) or check the observations "
+                    "for NaN/inf",
+                )
+        c.prev = r
+        return _StepOutput(r, u_s, err, err0, err_v, err_p, jumped, iterations)
+
+    def _run(
+        self, vision: Tensor, motor: Tensor, steps: int, w: Tensor, record: tuple[str, ...], progress: ProgressFn | None
+    ) -> ERSResult:
+        big_w = self.config.window
+        batch = vision.shape[0]
+        c = self.begin(vision[:, 0], motor[:, 0], w)
         out_v, out_m, out_mlog = [], [], []
         err, err0, err_v, err_p = (vision.new_zeros(batch, steps) for _ in range(4))
         acts: dict[str, list[Tensor]] = {k: [] for k in record}
-        proposing = None  # (B,) bool: the elements whose condition uses ERSConfig.proposals
-        if cfg.uses_proposals:
-            proposing = torch.tensor([cfg.proposals_for(m) for m in self.condition_names(w)], device=vision.device)
         jumped = torch.zeros(batch, steps, dtype=torch.bool, device=vision.device)
+        iterations = torch.zeros(batch, steps, dtype=torch.long, device=vision.device)
         for t in range(steps):
             s = max(0, t - big_w)
-            n = t - s
-            if s != start:  # slide by one: warm-start from the state after step s-1 = the old start
-                assert prev is not None and s == start + 1
-                with torch.no_grad():
-                    for k, p in params.items():
-                        p.copy_(prev.internal[k][:, 0])
-                        if k in restart:
-                            p.mul_(restart[k])  # u = 0 where the condition does not optimise k
-                    first_v, first_m = vision[:, s], motor[:, s]
-                    if feed_prediction:
-                        first_v = torch.where(observed[:, 0], first_v, prev.vision[:, 0])
-                        first_m = torch.where(observed[:, 1], first_m, prev.motor[:, 0])
-                start = s
-            start_mixture = mixture if s == 0 else None  # the intentions serve the sequence-start windows only
-            target_v, target_m = vision[:, s + 1 : t + 1], motor[:, s + 1 : t + 1]  # frames s+1..t
-            clean_v = torch.where(observed[:, 0, None], target_v, 0.0)  # (B, n, H, W)
-            clean_m = torch.where(observed[:, 1, None], target_m, 0.0)  # (B, n, D, S)
-            moved = False
-            if proposing is not None and s > 0 and n > 0:  # ERSConfig.proposals: jump to the repertoire?
-                first_v, first_m, jumped[:, t] = self.propose(
-                    params, first_v, first_m, s, clean_v, clean_m, w, proposing, kept_first, restart
-                )
-                moved = bool(jumped[:, t].any())
-            if optimizer is None or not cfg.keep_moments or moved:
-                leaves = [params[k] for k in optimised] + [c.z for c in coords.values()]
-                if start_mixture is not None:
-                    leaves.append(start_mixture.logits)
-                optimizer = torch.optim.Adam(leaves, lr=cfg.lr, betas=cfg.betas)
-            v_in, m_in = first_v.unsqueeze(1), first_m.unsqueeze(1)  # (B, 1, H, W), (B, 1, D, S)
-            if n > 0:
-                masks = start_masks if s == 0 else grad_masks
-                err0[:, t] = self.optimise_window(
-                    params,
-                    optimizer,
-                    s,
-                    v_in,
-                    m_in,
-                    clean_v,
-                    clean_m,
-                    w,
-                    t,
-                    grad_masks=masks,
-                    coords=coords,
-                    mixture=start_mixture,
-                )
-            with torch.no_grad():
-                # The optimised window, continued one step: output n predicts frame t+1.
-                u_s = params if start_mixture is None else start_mixture.add_to(params)  # U_s in full
-                r = net.rollout(self._window_state(u_s, s), n + 1, "closed", v_in, m_in, record="all")
-                if n > 0:
-                    err[:, t] = self._window_error(r, n, clean_v, clean_m, w)
-                    window = Rollout(r.vision[:, :n], r.motor[:, :n], r.motor_log[:, :n])
-                    err_v[:, t], err_p[:, t] = prediction_errors(window, target_v, target_m)  # unweighted
-                finite = torch.stack(
-                    [
-                        torch.isfinite(err[:, t]).all(),
-                        torch.isfinite(err0[:, t]).all(),
-                        torch.isfinite(r.vision[:, -1]).all(),
-                        torch.isfinite(r.motor_log[:, -1]).all(),
-                        *(torch.isfinite(p).all() for p in params.values()),
-                    ]
-                )
-                if not bool(finite.all()):
-                    what = [
-                        "window error after optimisation",
-                        "window error before optimisation",
-                        "visual prediction",
-                        "proprioceptive prediction",
-                        *(f"U_{{t-W}}[{k}]" for k in params),
-                    ]
-                    bad = [name for name, ok in zip(what, finite.tolist()) if not ok]
-                    raise ERSDivergenceError(
-                        t,
-                        f"ERS diverged at time step t={t} (window start s={s}): non-finite "
-                        f"{', '.join(bad)}; lower ers.lr (now {cfg.lr}) or check the observations "
-                        "for NaN/inf",
-                    )
-                out_v.append(r.vision[:, -1])
-                out_m.append(r.motor[:, -1])
-                out_mlog.append(r.motor_log[:, -1])
-                for k in record:
-                    acts[k].append(r.activations[k][:, -1])
-            prev = r
+            o = self.advance(c, t, vision[:, s : t + 1], motor[:, s : t + 1])
+            r = o.rollout
+            err[:, t], err0[:, t], err_v[:, t], err_p[:, t] = (
+                o.window_error,
+                o.window_error_initial,
+                o.window_vision_error,
+                o.window_motor_error,
+            )
+            jumped[:, t], iterations[:, t] = o.jumped, o.iterations
+            out_v.append(r.vision[:, -1])
+            out_m.append(r.motor[:, -1])
+            out_mlog.append(r.motor_log[:, -1])
+            for k in record:
+                acts[k].append(r.activations[k][:, -1])
             if progress is not None:
                 progress(t, steps, err[:, t])
         pred_v, pred_m, pred_mlog = torch.stack(out_v, 1), torch.stack(out_m, 1), torch.stack(out_mlog, 1)
@@ -1180,8 +1452,9 @@ class ErrorRegression:
             window_start=torch.tensor(
                 [max(0, t - big_w) for t in range(steps)], dtype=torch.long, device=vision.device
             ),
-            final_window_initial={k: p.detach().clone() for k, p in u_s.items()},
+            final_window_initial={k: p.detach().clone() for k, p in o.u_s.items()},
             proposal_accepted=jumped,
+            iterations=iterations,
         )
 
 
