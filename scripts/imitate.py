@@ -54,7 +54,7 @@ from datamodules.simulation.scene import STAGE_CAMERA, STAGE_SIZE, FrameRenderer
 from pvmdnn.codec import SoftmaxCodec  # noqa: E402
 from pvmdnn.ers import ERSConfig, StateSubspace  # noqa: E402
 from pvmdnn.evaluation import RecognitionTarget, ers_subspace, recognition_target  # noqa: E402
-from pvmdnn.imitation import episode_scores, latency_stats, recognised_labels  # noqa: E402
+from pvmdnn.imitation import episode_scores, latency_stats, recognised_labels, segments_of  # noqa: E402
 from pvmdnn.lightning_module import PVMDNNModule  # noqa: E402
 from pvmdnn.network import PVMDNN, SLOW_LAYERS, context_activation  # noqa: E402
 
@@ -216,6 +216,11 @@ def demonstration(setup: Setup, opts: argparse.Namespace) -> tuple[np.ndarray, n
             raise SystemExit(f"--random {count}: every order drawn is a test sequence's; give --order")
     plan, labels = sequence_plan(segments, cfg, rng, opts.time_jitter)
     return plan, labels
+
+
+def demonstrated_order(labels: np.ndarray, names: list[str]) -> list[str]:
+    """The names of the demonstrated primitives, in order."""
+    return [names[int(labels[start])] for start, _ in segments_of(labels)]
 
 
 # ---------------------------------------------------------------------- the live loop
@@ -397,29 +402,39 @@ def format_table(results: dict[str, dict], control_dt: float) -> str:
     lines.append(f"(the scripted row is scored against the demonstrator; one control step = {control_dt * 1e3:g} ms)")
     networks = [c for c in results if c != "scripted"]
     if networks:
-        first = results[networks[0]]["segments"]
+        group = 44
+        lines += ["", " " * 18 + "".join(f"{LABELS[c]:-^{group}}  " for c in networks)]
         head = f"{'seg':<4}{'primitive':<14}" + "".join(
-            f"{c + ' RMSE°':>13}{c + ' lag':>11}{c + ' frame':>13}{c + ' recognised':>20}" for c in networks
+            f"{'RMSE °':>8}{'lag':>5}{'at lag °':>10}{'frame MSE':>10}{'recognised':>11}  " for _ in networks
         )
-        lines += ["", head, "-" * len(head)]
-        for j, seg in enumerate(first):
+        lines += [head, "-" * len(head)]
+        for j, seg in enumerate(results[networks[0]]["segments"]):
             row = f"{j:<4}{seg['primitive']:<14}"
             for c in networks:
-                s = results[c]["segments"][j]
-                row += f"{_fmt(s['joint_rmse_deg']):>13}{s['lag_steps']:>11d}{_fmt(s['vision_mse'], '.4f'):>13}"
-                row += f"{s['recognised'] or '-':>20}"
-            lines.append(row)
+                x = results[c]["segments"][j]
+                row += f"{_fmt(x['joint_rmse_deg']):>8}{x['lag_steps']:>5d}{_fmt(x['lag_rmse_deg']):>10}"
+                row += f"{_fmt(x['vision_mse'], '.4f'):>10} {x['recognised'] or '-':>10}  "
+            lines.append(row.rstrip())
+    lines += [
+        "",
+        f"{'latency (ms)':<22}" + "".join(f"{k + ' p50/p90/max':>26}" for k in ("render", "policy", "physics")),
+    ]
+    for c, r in results.items():
+        cells = []
+        for k in ("render", "policy", "physics"):
+            x = r["latency_ms"][k]
+            cells.append(f"{_fmt(x['median'], '.1f')}/{_fmt(x['p90'], '.1f')}/{_fmt(x['max'], '.1f')}")
+        lines.append(f"{LABELS[c]:<22}" + "".join(f"{cell:>26}" for cell in cells))
     return "\n".join(lines)
 
 
 def joint_plot(episodes: dict[str, Episode], labels: np.ndarray, names: list[str], cfg: PrimitiveConfig, path: Path):
     """Executed vs reference elbows (and the frame error) over time, segments marked (matplotlib PNG)."""
-    from pvmdnn.imitation import segments_of
     from pvmdnn.plotting import plt
 
     control_dt = cfg.control_dt
 
-    fig, axes = plt.subplots(3, 1, figsize=(11, 7.5), sharex=True, height_ratios=[1, 1, 0.7])
+    fig, axes = plt.subplots(3, 1, figsize=(13, 7.5), sharex=True, height_ratios=[1, 1, 0.7])
     steps = len(labels)
     t = np.arange(steps) * control_dt
     styles = {"scripted": dict(color="k", lw=1.6), "ers": dict(color="C0"), "entrain": dict(color="C1")}
@@ -442,9 +457,9 @@ def joint_plot(episodes: dict[str, Episode], labels: np.ndarray, names: list[str
         for ax in axes:
             ax.axvline(start * control_dt, color="0.7", lw=0.8)
         axes[0].text(start * control_dt, 1.02, names[int(labels[start])], transform=axes[0].get_xaxis_transform())
-    axes[0].legend(fontsize=7, ncol=3, loc="lower right")
+    axes[0].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     if axes[2].lines:
-        axes[2].legend(fontsize=7)
+        axes[2].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     return fig
@@ -551,7 +566,7 @@ def main(argv: list[str] | None = None) -> dict:
     setup = load_setup(opts)
     out = check_out(Path(opts.out) if opts.out else default_out(setup.config_path))
     plan, labels = demonstration(setup, opts)
-    order = [setup.names[int(labels[s])] for s in sorted({0, *np.flatnonzero(np.diff(labels)) + 1})]
+    order = demonstrated_order(labels, setup.names)
     dt = setup.cfg.control_dt
     ers = setup.ers_config
     print(
