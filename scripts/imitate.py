@@ -97,6 +97,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     order.add_argument("--order", nargs="+", metavar="PRIMITIVE", help="the primitives the demonstrator performs")
     order.add_argument("--random", type=int, metavar="N", help="N random training primitives (default 4)")
     p.add_argument("--seed", type=int, default=0, help="seed of --random and of the time warps")
+    p.add_argument("--data_dir", default=None, help="the data cache root (default: the config's data_dir)")
     p.add_argument("--time_jitter", type=float, default=None, help="time-warp std (steps; default: the data's)")
     p.add_argument("--window", type=int, default=None, help="override the model's ERS window W")
     p.add_argument("--iterations", type=int, default=None, help="override the model's ERS iterations")
@@ -135,7 +136,7 @@ def resolve_checkpoint(ckpt: str, config: Path) -> Path:
     return path
 
 
-def scene_datamodule(config: Path) -> PrimitivesDataModule:
+def scene_datamodule(config: Path, data_dir: str | None = None) -> PrimitivesDataModule:
     """The run's data module (simulates nothing yet): its settings are the scene's."""
     if not config.is_file():
         raise SystemExit(f"--config {config}: no such file")
@@ -146,7 +147,10 @@ def scene_datamodule(config: Path) -> PrimitivesDataModule:
             f"got {data.get('class_path') if isinstance(data, dict) else data!r}"
         )
     try:
-        return PrimitivesDataModule(**{**(data.get("init_args") or {}), "isolate_renderer": True})
+        args = {**(data.get("init_args") or {}), "isolate_renderer": True}
+        if data_dir is not None:
+            args["data_dir"] = data_dir
+        return PrimitivesDataModule(**args)
     except (TypeError, ValueError) as e:
         raise SystemExit(f"--config {config}: data.init_args: {e}") from e
 
@@ -167,7 +171,7 @@ def check_fits(hparams: dict[str, Any], cfg: PrimitiveConfig, ckpt: Path, config
 def load_setup(opts: argparse.Namespace) -> Setup:
     """The scene settings, the trained network on ``--device``, the recognition reference and the ERS settings."""
     config = Path(opts.config)
-    dm = scene_datamodule(config)
+    dm = scene_datamodule(config, opts.data_dir)
     ckpt = resolve_checkpoint(opts.ckpt_path, config)
     device = torch.device(opts.device)
     if device.type == "cuda" and not torch.cuda.is_available():

@@ -130,17 +130,18 @@ def test_executed_angles_follow_the_servo_targets_through_the_physics():
     assert np.abs(angles[:, 1] - 60.0).max() < 1.0  # the other elbow holds its target
 
 
-def test_executed_angles_lag_the_network_targets(imitation):
+def test_executed_angles_lag_the_targets(imitation):
+    """In every run the servos approach the target held over a control period without reaching it at once."""
     _, out, _ = imitation
     traj = np.load(out / "trajectories.npz")
-    executed, targets = traj["ers_executed"], traj["ers_targets"]  # (T, 2), (T-1, 2): targets[k] held k -> k+1
-    assert targets.shape == (executed.shape[0] - 1, 2)
-    assert not np.allclose(executed[1:], targets, atol=1e-3)  # the servos do not reach a target at once
-    # ... but move towards it: the step's displacement has the sign of the remaining error where that is large
-    gap, move = targets - executed[:-1], np.diff(executed, axis=0)
-    big = np.abs(gap) > 1.0
-    if big.any():
-        assert np.mean(np.sign(gap[big]) == np.sign(move[big])) > 0.7
+    for name in ("ers", "entrain", "scripted"):
+        executed, targets = traj[f"{name}_executed"], traj[f"{name}_targets"]  # (T, 2), (T-1, 2): k -> k+1
+        assert targets.shape == (executed.shape[0] - 1, 2)
+        before, after = np.abs(targets - executed[:-1]), np.abs(targets - executed[1:])
+        moving = before > 1e-3  # (the scripted learner rests at home while the demonstrator does)
+        assert moving.mean() > 0.5 and np.all(after[moving] > 1e-6), name  # never there at once: no angle is written
+        assert np.mean(after < before) > 0.7, name  # but nearer it after the period than before, mostly
+        assert after.mean() < 0.6 * before.mean(), name
 
 
 def test_mismatched_checkpoint_gives_one_clear_line(run_dir, tmp_path):
