@@ -57,6 +57,7 @@ from pvmdnn.evaluation import RecognitionTarget, ers_subspace, recognition_targe
 from pvmdnn.imitation import episode_scores, latency_stats, recognised_labels, segments_of  # noqa: E402
 from pvmdnn.lightning_module import PVMDNNModule  # noqa: E402
 from pvmdnn.network import PVMDNN, SLOW_LAYERS, context_activation  # noqa: E402
+from pvmdnn.online_ers import OnlineEntrainment, OnlineERS  # noqa: E402
 
 CONDITION_NAMES = ("ers", "entrain", "scripted")
 LABELS = {"ers": "ERS (vision)", "entrain": "visual entrainment", "scripted": "scripted (reference)"}
@@ -176,7 +177,10 @@ def load_setup(opts: argparse.Namespace) -> Setup:
     device = torch.device(opts.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         raise SystemExit(f"--device {opts.device}: CUDA is not available on this machine")
-    checkpoint = torch.load(ckpt, map_location="cpu", weights_only=False)
+    try:
+        checkpoint = torch.load(ckpt, map_location="cpu", weights_only=False)
+    except Exception as e:  # noqa: BLE001 (any unreadable file)
+        raise SystemExit(f"--ckpt_path {ckpt}: not a readable checkpoint ({type(e).__name__}: {e})") from e
     check_fits(checkpoint.get("hyper_parameters", {}), dm.config, ckpt, config)
     model = PVMDNNModule.load_from_checkpoint(ckpt, map_location="cpu").eval().to(device)
     overrides = {k: getattr(opts, k) for k in ("window", "iterations", "lr") if getattr(opts, k) is not None}
@@ -248,8 +252,6 @@ class Episode:
 
 def make_learner(setup: Setup, condition: str, budget_ms: float | None):
     """``OnlineERS`` on vision or ``OnlineEntrainment`` (vision external); ``None`` for the scripted run."""
-    from pvmdnn.online_ers import OnlineEntrainment, OnlineERS
-
     if condition == "ers":
         return OnlineERS(setup.network, setup.ers_config, "vision", subspace=setup.subspace, budget_ms=budget_ms)
     if condition == "entrain":
@@ -278,13 +280,14 @@ def run_condition(
 
     cfg, codec, device = setup.cfg, setup.codec, setup.device
     steps = plan.shape[0]
+    frame_shape = (cfg.image_height, cfg.image_width)
     ep = Episode(
         condition,
         executed=np.empty((steps, 2), np.float32),
         targets=np.empty((steps - 1, 2), np.float32),
         demo=np.empty((steps, 2), np.float32),
-        frames=np.empty((steps, cfg.image_height, cfg.image_width), np.float32),
-        predicted=None if condition == "scripted" else np.empty((steps - 1, cfg.image_height, cfg.image_width)),
+        frames=np.empty((steps, *frame_shape), np.float32),
+        predicted=None if condition == "scripted" else np.empty((steps - 1, *frame_shape), np.float32),
         activations=None,
     )
     learner = make_learner(setup, condition, budget_ms)

@@ -20,6 +20,7 @@ from datamodules.simulation.scene import STAGE_SIZE
 from pvmdnn.imitation import lag_score, segments_of
 from pvmdnn.lightning_module import PVMDNNModule
 
+pytestmark = pytest.mark.filterwarnings("ignore:ClosedLoopCheckpoint saved no checkpoint")  # 2 epochs: no best
 ORDER = ["B-full-full", "L-full-half"]  # two of configs/tiny.yaml's primitives, not its test sequence's order
 
 
