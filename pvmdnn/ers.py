@@ -1118,7 +1118,7 @@ class ErrorRegression:
                 e_all = e.detach() if idx is None else e.new_full((batch,), math.inf).index_copy(0, idx, e.detach())
                 history[i] = e_all
                 if i > 0:
-                    done = e_all < floor
+                    done = (floor > 0) & (e_all < floor)  # (a summed KL can round below 0)
                     if i >= cfg.stop_patience:
                         old = history[i - cfg.stop_patience]
                         done |= (rel > 0) & (old - e_all <= rel * old)

@@ -34,6 +34,8 @@ CONDITIONS: dict[str, tuple[str, str]] = {
     "entrain_motor": ("entrain", "motor"),
 }
 METRICS = ("vision_mse", "joint_rmse_deg", "recognition_acc", "gesture_type_acc")
+#: The extra metric of the ERS conditions: the mean Adam updates per time step (t >= 1).
+ERS_METRICS = ("ers_iterations",)
 
 
 @dataclass
@@ -562,11 +564,14 @@ def _condition_scores(
     steps = result.vision.shape[1]
     length = batch["vision"].shape[1]
     n = min(steps, length - 1)  # entry t predicts frame t+1
-    return {
+    out = {
         "vision_mse": vision_mse(result.vision[:, :n], batch["vision"][:, 1 : n + 1]),
         "joint_rmse_deg": joint_rmse_deg(codec, result.motor[:, :n], batch["joints"][:, 1 : n + 1]),
         **recognition_scores(result, batch["labels"], target, skip),
     }
+    if result.iterations is not None and steps > 1:  # ERS: t = 0 has an empty window and no updates
+        out["ers_iterations"] = float(result.iterations[:, 1:].double().mean())
+    return out
 
 
 def experiment2_scores(
@@ -598,7 +603,10 @@ def experiment2_scores(
             (:func:`ers_subspace`).
 
     Returns:
-        (condition -> metric -> value, condition -> :class:`ERSResult`).
+        (condition -> metric -> value, condition -> :class:`ERSResult`). The metrics are :data:`METRICS`,
+        and for the ERS conditions also :data:`ERS_METRICS` (``ers_iterations``: the mean Adam updates
+        per time step, ``config.iterations`` unless ``config.stop_error`` / ``stop_improvement`` /
+        ``budget_ms`` stop them earlier).
     """
     unknown = [c for c in conditions if c not in CONDITIONS]
     if unknown:
