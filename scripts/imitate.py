@@ -117,7 +117,9 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument(
         "--conditions", nargs="+", default=list(CONDITION_NAMES), choices=CONDITION_NAMES, help="what to run"
     )
-    p.add_argument("--budget_ms", type=float, default=None, help="ERS time budget per control step (ms)")
+    p.add_argument(
+        "--budget_ms", type=float, default=None, help="ERS time budget per control step, ms (default: the model's)"
+    )
     p.add_argument("--tensorboard", action="store_true", help="also log to <out>/tensorboard")
     p.add_argument("--no_pictures", action="store_true", help="no GIFs, no stage view (only scores and the plot)")
     return p.parse_args(argv)
@@ -576,9 +578,10 @@ def main(argv: list[str] | None = None) -> dict:
     order = demonstrated_order(labels, setup.names)
     dt = setup.cfg.control_dt
     ers = setup.ers_config
+    budget = opts.budget_ms if opts.budget_ms is not None else getattr(ers, "budget_ms", None)  # else the model's
     print(
         f"imitating {' -> '.join(order)}: {len(labels)} control steps of {dt * 1e3:g} ms; ERS W={ers.window}, "
-        f"{ers.iterations} iterations, budget {opts.budget_ms or 'none'} ms, device {setup.device}",
+        f"{ers.iterations} iterations, budget {budget or 'none'} ms, device {setup.device}",
         flush=True,
     )
     episodes = run_all(setup, plan, opts.conditions, opts.budget_ms, not opts.no_pictures, not opts.no_progress)
@@ -596,7 +599,7 @@ def main(argv: list[str] | None = None) -> dict:
         "control_dt": dt,
         "steps": len(labels),
         "device": str(setup.device),
-        "budget_ms": opts.budget_ms,
+        "budget_ms": budget,
         "ers": {k: getattr(setup.ers_config, k) for k in ("window", "iterations", "lr")},
         "conditions": shown,
     }
