@@ -60,4 +60,4 @@ data:
   init_args:
     data_dir: data
     length: 80
-    seed: 0
+    val_seed: 0                  # the ERS validation draw; test draws: test_seeds [1, 2, 3]

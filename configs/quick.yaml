@@ -116,5 +116,5 @@ data:
   init_args:
     data_dir: data
     length: 80
-    seed: 0
+    val_seed: 0                  # the ERS validation draw; test draws: test_seeds [1, 2, 3]
     batch_size: 4                # four Adam steps per epoch (the paper does not say; docs/results.md)

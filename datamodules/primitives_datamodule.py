@@ -10,7 +10,7 @@ from pathlib import Path
 
 from datamodules.sequence_datamodule import SequenceDataModule
 from datamodules.sequences import DataFileError, load_sequences
-from datamodules.simulation.primitives import PrimitiveConfig
+from datamodules.simulation.primitives import PrimitiveConfig, split_files
 
 log = logging.getLogger(__name__)
 
@@ -26,18 +26,22 @@ def _simulate(config: dict, out_dir: str) -> dict[str, str]:
 
 
 class PrimitivesDataModule(SequenceDataModule):
-    """The 16 MuJoCo hand-waving primitives (training) and the ERS test sequences.
+    """The 16 MuJoCo hand-waving primitives (training) and the ERS validation and test splits.
 
     ``prepare_data`` simulates once and caches under ``data_dir/<cache key>/``
-    (``train.npz``, ``test.npz`` and their JSON sidecars), where the key hashes every
-    generator setting and the scene. Changing a setting gives a new cache folder; an
-    existing valid cache loads in a fraction of a second. A cache file that is
-    missing, unreadable (truncated or corrupt), fails :func:`load_sequences`
+    (``train.npz``, ``val_ers.npz``, ``test.npz`` and their JSON sidecars), where the key
+    hashes every generator setting and the scene. Changing a setting gives a new cache
+    folder; an existing valid cache loads in a fraction of a second. A cache file that
+    is missing, unreadable (truncated or corrupt), fails :func:`load_sequences`
     validation, or whose sidecar does not match, is regenerated.
 
-    The training file (16 primitives) is also the validation file; the test file
-    holds the concatenated ERS sequences with per-step ``labels``. The generator
-    settings are those of :class:`~datamodules.simulation.primitives.PrimitiveConfig`.
+    Three splits. The training file (16 primitives) is also the file of the validation
+    loss (the paper validates on its training primitives). ``val_ers.npz`` holds the ERS
+    sequences of ``val_seed``, the *validation* split on which ERS settings are chosen
+    (``callbacks.ERSEvaluation``); ``test.npz`` the draws of ``test_seeds`` (new primitive
+    orders, time warps and noise; per-sequence ``draw``), the *test* split that
+    ``trainer.test`` scores. The generator settings are those of
+    :class:`~datamodules.simulation.primitives.PrimitiveConfig`.
 
     Args:
         data_dir: Root folder of the caches.
@@ -59,11 +63,12 @@ class PrimitivesDataModule(SequenceDataModule):
         demo_kp: Demonstrator elbow servo stiffness.
         learner_kp: Learner elbow servo stiffness.
         dampratio: Servo damping relative to critical.
-        num_test_sequences: ERS test sequences (0: none, ``trainer.test`` unavailable).
-        test_segments: Primitives per test sequence.
-        noise_std: Noise on the test joints (degrees).
-        time_jitter: Time-warp std of the test segments (steps).
-        seed: Seed of the test permutation, warps and noise.
+        num_test_sequences: ERS sequences per draw (0: no ERS splits, ``trainer.test`` unavailable).
+        test_segments: Primitives per ERS sequence.
+        noise_std: Noise on the ERS joints (degrees).
+        time_jitter: Time-warp std of the ERS segments (steps).
+        val_seed: Seed of the validation draw (order, warps and noise); ``None``: no validation split.
+        test_seeds: Seeds of the test draws, never ``val_seed`` (``None``: ``[1, 2, 3]``); ``[]``: no test split.
         softmax_units: Softmax units per joint (S).
         batch_size: Sequences per batch; ``None``: all in one batch.
         codec_low: Lowest softmax reference angle (degrees).
@@ -99,7 +104,8 @@ class PrimitivesDataModule(SequenceDataModule):
         test_segments: int = 4,
         noise_std: float = 2.0,
         time_jitter: float = 2.0,
-        seed: int = 0,
+        val_seed: int | None = 0,
+        test_seeds: list[int] | None = None,
         softmax_units: int = 10,
         batch_size: int | None = None,
         codec_low: float = 0.0,
@@ -108,7 +114,13 @@ class PrimitivesDataModule(SequenceDataModule):
         num_workers: int = 0,
         isolate_renderer: bool = True,
     ) -> None:
-        super().__init__(None, None, None, batch_size, codec_low, codec_high, codec_width, num_workers)
+        super().__init__(
+            batch_size=batch_size,
+            codec_low=codec_low,
+            codec_high=codec_high,
+            codec_width=codec_width,
+            num_workers=num_workers,
+        )
         self.config = PrimitiveConfig(
             length=length,
             cycles=cycles,
@@ -132,7 +144,8 @@ class PrimitivesDataModule(SequenceDataModule):
             test_segments=test_segments,
             noise_std=noise_std,
             time_jitter=time_jitter,
-            seed=seed,
+            val_seed=val_seed,
+            test_seeds=[1, 2, 3] if test_seeds is None else test_seeds,
             codec_low=codec_low,
             codec_high=codec_high,
             codec_units=softmax_units,
@@ -156,9 +169,8 @@ class PrimitivesDataModule(SequenceDataModule):
 
     @property
     def cache_files(self) -> dict[str, Path]:
-        """The cached ``.npz`` files by split (``train``, and ``test`` when test sequences are made)."""
-        splits = ("train", "test") if self.config.num_test_sequences > 0 else ("train",)
-        return {s: self.cache_dir / f"{s}.npz" for s in splits}
+        """The cached ``.npz`` files by split: ``train``, and ``val_ers`` / ``test`` where those draws are made."""
+        return {s: self.cache_dir / f"{s}.npz" for s in split_files(self.config)}
 
     def cache_problem(self, validate: bool = True) -> str | None:
         """Why the cache is not usable, or ``None`` if it is.
@@ -225,4 +237,5 @@ class PrimitivesDataModule(SequenceDataModule):
         files = self.cache_files if self._cache_checked else self.ensure_cache(validate=False)
         self.train_path = str(files["train"])
         self.val_path = str(files["train"])
+        self.val_ers_path = str(files["val_ers"]) if "val_ers" in files else None
         self.test_path = str(files["test"]) if "test" in files else None

@@ -10,8 +10,20 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
-from datamodules.sequences import SequenceData, load_sequences
+from datamodules.sequences import DataFileError, SequenceData, load_sequences
 from pvmdnn.codec import SoftmaxCodec
+
+
+def draws_of(data: SequenceData) -> np.ndarray:
+    """(N,) int64 draw of every sequence of a file: its ``draw`` array, or 0 for all when it has none."""
+    draw = data.extra.get("draw")
+    if draw is None:
+        return np.zeros(data.num_sequences, dtype=np.int64)
+    if draw.shape != (data.num_sequences,) or not np.issubdtype(draw.dtype, np.integer):
+        raise DataFileError(
+            f"{data.path} [key 'draw']: expected ({data.num_sequences},) integers, got {draw.shape} {draw.dtype}"
+        )
+    return draw.astype(np.int64)
 
 
 class SequenceDataset(Dataset):
@@ -46,7 +58,13 @@ class SequenceDataset(Dataset):
 
 
 class SequenceDataModule(L.LightningDataModule):
-    """Loads train / val / test `.npz` files in the layout of :mod:`datamodules.sequences`.
+    """Loads train / val / ERS validation / test `.npz` files in the layout of :mod:`datamodules.sequences`.
+
+    Three splits: the training sequences (and the validation loss, on ``val_path``); the
+    ERS *validation* sequences (``val_ers_path``), on which ERS settings are chosen and
+    which ``callbacks.ERSEvaluation`` scores; the *test* sequences (``test_path``), used
+    for nothing but ``trainer.test``. A file may hold several draws of ERS sequences, told
+    apart by an optional ``draw`` (N,) integer array (absent: one draw, 0).
 
     All training sequences form one batch by default, as in the paper (16 at once).
     Sizes the model needs (``image_size``, ``num_joints``, ``softmax_units``,
@@ -57,6 +75,8 @@ class SequenceDataModule(L.LightningDataModule):
         train_path: Training sequences (one learned initial state each).
         val_path: Validation sequences; defaults to the training file (generation checks).
         test_path: ERS test sequences (optional; ``trainer.test`` needs it).
+        val_ers_path: ERS validation sequences (optional; ``callbacks.ERSEvaluation`` needs it). Must not
+            be the test file: settings chosen on it would then be scored on the sequences they were chosen on.
         batch_size: Sequences per batch; ``None`` puts all of them in one batch.
         codec_low: Lowest softmax reference angle (degrees).
         codec_high: Highest softmax reference angle (degrees).
@@ -69,6 +89,7 @@ class SequenceDataModule(L.LightningDataModule):
         train_path: str | None = None,
         val_path: str | None = None,
         test_path: str | None = None,
+        val_ers_path: str | None = None,
         batch_size: int | None = None,
         codec_low: float = 0.0,
         codec_high: float = 120.0,
@@ -81,6 +102,7 @@ class SequenceDataModule(L.LightningDataModule):
         self.train_path = train_path
         self.val_path = val_path
         self.test_path = test_path
+        self.val_ers_path = val_ers_path
         self.batch_size = batch_size
         self.codec = SoftmaxCodec(codec_low, codec_high, 10, codec_width)  # units fixed on load
         self._codec_args = (codec_low, codec_high, codec_width)
@@ -88,6 +110,7 @@ class SequenceDataModule(L.LightningDataModule):
         self._train: SequenceData | None = None
         self._val: SequenceData | None = None
         self._test: SequenceData | None = None
+        self._val_ers: SequenceData | None = None
 
     # ----------------------------------------------------------------- sizes
     def _paths(self) -> None:
@@ -140,6 +163,58 @@ class SequenceDataModule(L.LightningDataModule):
     def _load_like_train(self, path: str | Path) -> SequenceData:
         t = self.train_data
         return load_sequences(path, image_size=t.image_size, num_joints=t.num_joints, softmax_units=t.softmax_units)
+
+    @property
+    def val_ers_data(self) -> SequenceData:
+        """The ERS validation split (loaded on first use)."""
+        if self._val_ers is None:
+            self._paths()
+            if self.val_ers_path is None:
+                raise ValueError(
+                    "data.val_ers_path is not set: callbacks.ERSEvaluation needs ERS validation sequences "
+                    "(an .npz like the test file, but other sequences)"
+                )
+            if self.test_path is not None and Path(self.val_ers_path).resolve() == Path(self.test_path).resolve():
+                raise ValueError(
+                    f"data.val_ers_path and data.test_path are the same file ({self.val_ers_path}): the ERS "
+                    "validation sequences must not be the test sequences"
+                )
+            self._val_ers = self._load_like_train(self.val_ers_path)
+        return self._val_ers
+
+    @property
+    def test_data(self) -> SequenceData:
+        """The test split (loaded on first use)."""
+        if self._test is None:
+            self.setup("test")
+        return self._test
+
+    def split_data(self, split: str) -> SequenceData:
+        """``"val"``: the ERS validation split; ``"test"``: the test split."""
+        if split not in ("val", "test"):
+            raise ValueError(f"split must be 'val' (ERS validation) or 'test', got {split!r}")
+        return self.val_ers_data if split == "val" else self.test_data
+
+    def split_batch(self, split: str, draw: int | None = None) -> dict[str, torch.Tensor]:
+        """Every sequence of a split (``"val"`` or ``"test"``), or of one of its draws, as one batch.
+
+        Raises:
+            ValueError: If the split holds no sequence of ``draw`` (naming the draws it holds).
+        """
+        data = self.split_data(split)
+        batch = SequenceDataset(data, self.codec).as_batch()
+        if draw is None:
+            return batch
+        draws = torch.from_numpy(draws_of(data))
+        chosen = draws == int(draw)
+        if not bool(chosen.any()):
+            held = sorted(set(draws.tolist()))
+            raise ValueError(f"{data.path}: no sequence of draw {draw}; the file holds draws {held}")
+        return {k: v[chosen] for k, v in batch.items()}
+
+    def val_ers_dataloader(self) -> DataLoader:
+        """The ERS validation split (what ``callbacks.ERSEvaluation`` scores)."""
+        return self._loader(self.val_ers_data, shuffle=False)
 
     def setup(self, stage: str | None = None) -> None:
         _ = self.train_data

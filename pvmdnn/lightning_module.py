@@ -548,28 +548,89 @@ class PVMDNNModule(L.LightningModule):
         self.log("val/E_V", e_v, batch_size=bs, sync_dist=True)
         self.log("val/E_P", e_p, batch_size=bs, sync_dist=True)
 
-    def on_test_start(self) -> None:
-        self._recognition = None
-        self._replay_train = None
-        self._subspace = None
-        dm = getattr(self.trainer, "datamodule", None)
-        if dm is None or not hasattr(dm, "training_batch"):
-            if self.ers_config.needs_training_sequences:
+    def ers_references(
+        self,
+        train: dict[str, Tensor] | None,
+        gestures: list[str] | None,
+        config: ERSConfig | None = None,
+        recognition_layers: list[str] | dict[str, list[str]] | None = None,
+    ) -> tuple[dict[str, RecognitionTarget] | None, StateSubspace | None]:
+        """What ERS and its scores take from the training sequences: the recognition targets of
+        ``recognition_layers`` and the state subspace ``config`` (default ``ers_config``) asks for.
+
+        Args:
+            train: Every training sequence in one batch (``training_batch()`` of the DataModule), or ``None``
+                (recognition scores are then NaN; an ERS config that needs the training runs is refused).
+            gestures: Gesture type of each training sequence.
+            config: ERS settings (default: the model's own).
+            recognition_layers: As the model's argument (default: the model's own).
+        """
+        config = self.ers_config if config is None else config
+        layers = self.recognition_layers if recognition_layers is None else recognition_layers
+        if train is None:
+            if config.needs_training_sequences:
                 raise RuntimeError(
                     "ers.subspace and ers.proposals need the training sequences (a datamodule with "
                     "training_batch()) to take the state subspace and the repertoire from"
                 )
+            return None, None
+        train = outside_inference_mode(train, self.device)
+        with torch.inference_mode(False):
+            recognition = recognition_targets(self.network, train, gestures, layers)
+            subspace = ers_subspace(self.network, train, config)
+        return recognition, subspace
+
+    def ers_scores(
+        self,
+        batch: dict[str, Tensor],
+        config: ERSConfig | None = None,
+        recognition: dict[str, RecognitionTarget] | None = None,
+        subspace: StateSubspace | None = None,
+        conditions: list[str] | None = None,
+        steps: int | None = None,
+        progress=None,
+    ) -> dict[str, dict[str, float]]:
+        """Experiment 2 on ``batch`` as ``trainer.test`` scores it (:func:`~pvmdnn.evaluation.experiment2_scores`).
+
+        Args:
+            batch: ERS sequences: ``vision`` (B, L, H, W), ``motor`` (B, L, D, S), ``joints`` (B, L, D),
+                ``labels`` (B, L).
+            config: ERS settings (default: the model's ``ers_config``).
+            recognition, subspace: From :meth:`ers_references` (with the same ``config``).
+            conditions: Default: ``test_conditions``.
+            steps: ERS time steps per sequence (default: ``test_steps``).
+            progress: Passed to :meth:`~pvmdnn.ers.ErrorRegression.run`.
+
+        Returns:
+            condition -> metric -> value.
+        """
+        batch = outside_inference_mode(batch, self.device)
+        with torch.inference_mode(False):
+            scores, _ = experiment2_scores(
+                self.network,
+                self.codec,
+                batch,
+                self.ers_config if config is None else config,
+                recognition,
+                self.test_conditions if conditions is None else conditions,
+                self.test_steps if steps is None else steps,
+                progress,
+                subspace=subspace,
+            )
+        return scores
+
+    def on_test_start(self) -> None:
+        self._replay_train = None
+        dm = getattr(self.trainer, "datamodule", None)
+        if dm is None or not hasattr(dm, "training_batch"):
+            self._recognition, self._subspace = self.ers_references(None, None)
             return  # no training sequences to recognise: recognition scores are NaN
         train = outside_inference_mode(dm.training_batch(), self.device)
         self._replay_train = {k: train[k] for k in ("vision", "joints")}
-        with torch.inference_mode(False):
-            self._recognition = recognition_targets(
-                self.network, train, dm.sequence_info["gesture"], self.recognition_layers
-            )
-            self._subspace = ers_subspace(self.network, train, self.ers_config)
+        self._recognition, self._subspace = self.ers_references(train, dm.sequence_info["gesture"])
 
     def test_step(self, batch: dict[str, Tensor], batch_idx: int) -> None:
-        """Experiment 2: ERS (visual / proprioceptive PE) and sensory entrainment on test sequences.
+        """Experiment 2: ERS (visual / proprioceptive PE) and sensory entrainment on the test split.
 
         Logs ``test/<condition>/{vision_mse, joint_rmse_deg, recognition_acc, gesture_type_acc}``,
         and, where every step carries its primitive's label, the yardsticks of :func:`replay_scores`
@@ -577,17 +638,7 @@ class PVMDNNModule(L.LightningModule):
         Lightning's inference mode (inputs are cloned out of it).
         """
         batch = outside_inference_mode(batch)
-        with torch.inference_mode(False):
-            scores, _ = experiment2_scores(
-                self.network,
-                self.codec,
-                batch,
-                self.ers_config,
-                self._recognition,
-                self.test_conditions,
-                self.test_steps,
-                subspace=self._subspace,
-            )
+        scores = self.ers_scores(batch, recognition=self._recognition, subspace=self._subspace)
         if self._replay_train is not None and bool((batch["labels"] >= 0).all()):
             scores.update(replay_scores(self._replay_train, batch, self.test_steps))
         bs = batch["vision"].shape[0]

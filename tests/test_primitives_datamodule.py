@@ -45,10 +45,11 @@ def test_prepare_simulates_and_loads(cached):
     root, dm = cached
     assert dm.simulated
     assert dm.cache_dir == root / dm.cache_key and len(dm.cache_key) == 12
-    for name in ("train.npz", "train.json", "test.npz", "test.json"):
+    for name in ("train.npz", "train.json", "val_ers.npz", "val_ers.json", "test.npz", "test.json"):
         assert (dm.cache_dir / name).is_file()
     side = json.loads((dm.cache_dir / "train.json").read_text())
-    assert side["cache_key"] == dm.cache_key and side["seed"] == 0
+    assert side["cache_key"] == dm.cache_key and side["seeds"] == []
+    assert json.loads((dm.cache_dir / "test.json").read_text())["seeds"] == [1, 2, 3]
     assert side["config"]["primitives"] == NAMES and side["config"]["length"] == 12
     dm.setup()
     assert dm.image_size == (48, 64) and dm.num_joints == 2 and dm.softmax_units == 10
@@ -58,8 +59,10 @@ def test_prepare_simulates_and_loads(cached):
     assert batch["vision"].shape == (3, 13, 48, 64) and batch["motor"].shape == (3, 13, 2, 10)
     assert dm.val_path == dm.train_path
     test = next(iter(dm.test_dataloader()))
-    assert test["vision"].shape == (1, 1 + 3 * 12, 48, 64)
+    assert test["vision"].shape == (3, 1 + 3 * 12, 48, 64)  # one sequence in each of the 3 test draws
     assert sorted(set(test["labels"][0].tolist())) == [0, 1, 2]
+    val = next(iter(dm.val_ers_dataloader()))
+    assert val["vision"].shape == (1, 1 + 3 * 12, 48, 64)
 
 
 def test_cache_reused(cached):
@@ -75,7 +78,8 @@ def test_cache_reused(cached):
 
 def test_changed_parameter_changes_cache(cached):
     root, dm = cached
-    assert make(root, seed=1).cache_dir != dm.cache_dir
+    assert make(root, val_seed=4).cache_dir != dm.cache_dir
+    assert make(root, test_seeds=[1, 2]).cache_dir != dm.cache_dir
     assert make(root, noise_std=1.0).cache_dir != dm.cache_dir
     assert make(root, home_angle=60).cache_dir == dm.cache_dir  # 60 == 60.0
     assert make(root, num_workers=2, batch_size=1).cache_dir == dm.cache_dir  # loader args do not count
@@ -110,7 +114,7 @@ def test_bad_cache_detected_and_regenerated(tmp_path, cached, damage):
 def test_paths_without_prepare_simulate_on_first_use(tmp_path):
     dm = make(tmp_path, num_test_sequences=0, primitives=["B-half-half"])
     assert dm.num_sequences == 1  # _paths() simulated the missing cache
-    assert dm.simulated and dm.test_path is None
+    assert dm.simulated and dm.test_path is None and dm.val_ers_path is None
     with pytest.raises(ValueError, match="test_path"):
         dm.setup("test")
 

@@ -40,7 +40,7 @@ SMALL = dict(
     test_segments=2,
     noise_std=3.0,
     time_jitter=0.5,
-    seed=3,
+    test_seeds=[3],
 )
 HOME = 60.0
 
@@ -109,7 +109,8 @@ def test_config_validation_and_key():
     with pytest.raises(ValueError, match="elbow range"):
         PrimitiveConfig(amplitude_full=70.0)
     assert PrimitiveConfig(home_angle=60).cache_key() == PrimitiveConfig(home_angle=60.0).cache_key()
-    assert PrimitiveConfig(seed=1).cache_key() != PrimitiveConfig(seed=2).cache_key()
+    assert PrimitiveConfig(val_seed=4).cache_key() != PrimitiveConfig(val_seed=5).cache_key()
+    assert PrimitiveConfig(test_seeds=[4]).cache_key() != PrimitiveConfig(test_seeds=[5]).cache_key()
 
 
 def test_time_warp_and_order():
@@ -189,7 +190,7 @@ def test_deterministic(dataset):
     again = simulate_test(small_config())
     for key in ("vision", "motor", "joints", "labels"):
         np.testing.assert_array_equal(again[key], getattr(test, key))
-    other = simulate_test(small_config(seed=4))
+    other = simulate_test(small_config(test_seeds=[4]))
     assert not np.array_equal(other["joints"], test.joints)
 
 

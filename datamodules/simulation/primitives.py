@@ -29,13 +29,20 @@ follow its planned trajectory (linearly interpolated between frames). Both robot
 move by ``mj_step`` through their PD servos, so the learner's recorded elbow angles
 lag the demonstrator by the observation delay plus its servo response.
 
-ERS test sequences. Each concatenates ``test_segments`` training primitives through
+ERS sequences. Each concatenates ``test_segments`` training primitives through
 the home posture, with a smooth random time warp (``time_jitter``, steps) of every
 segment's demonstrator trajectory, simulated as one continuous physics run; then
 Gaussian noise (``noise_std``, degrees) is added to the learner's recorded joints
-before encoding. By default 4 sequences of 4 segments cover all 16 primitives once
-(a seeded permutation). ``labels`` (N, L) give the primitive index (into the training
-file's order) of every step, ``gesture_labels`` (N, L) the gesture type index.
+before encoding. One *draw* of ``num_test_sequences`` sequences is made per seed: by
+default 4 sequences of 4 segments cover all 16 primitives once (a seeded permutation),
+and the seed also sets the time warps and the noise. ``labels`` (N, L) give the
+primitive index (into the training file's order) of every step, ``gesture_labels``
+(N, L) the gesture type index, ``draw`` (N,) the seed of each sequence.
+
+Splits. The training primitives do not depend on any seed. The draw of ``val_seed``
+is the *validation* split (``val_ers.npz``: ERS settings are chosen on it); the draws
+of ``test_seeds`` (other seeds: other orders, warps and noise) are the *test* split
+(``test.npz``, the draws concatenated), which is only reported.
 """
 
 from __future__ import annotations
@@ -114,6 +121,8 @@ def _cast(value: Any, type_str: str) -> Any:
         return float(value)
     if type_str.startswith("int"):
         return int(value)
+    if type_str.startswith("list[int]"):
+        return [int(v) for v in value]
     if type_str.startswith("list"):
         return [str(v) for v in value]
     return value
@@ -144,11 +153,14 @@ class PrimitiveConfig:
         demo_kp: Demonstrator elbow servo stiffness (N m / rad).
         learner_kp: Learner elbow servo stiffness (N m / rad).
         dampratio: Servo damping relative to critical damping.
-        num_test_sequences: ERS test sequences (0: no test file).
-        test_segments: Primitives concatenated in one test sequence.
-        noise_std: Std of the Gaussian noise added to the test joints (degrees).
-        time_jitter: Std of the smooth time warp of each test segment (steps).
-        seed: Seed of the test permutation, time warps and noise.
+        num_test_sequences: ERS sequences per draw, in the validation and in each test draw
+            (0: no ERS files).
+        test_segments: Primitives concatenated in one ERS sequence.
+        noise_std: Std of the Gaussian noise added to the ERS joints (degrees).
+        time_jitter: Std of the smooth time warp of each ERS segment (steps).
+        val_seed: Seed of the validation draw (permutation, time warps and noise); ``None``: no
+            validation ERS file.
+        test_seeds: Seeds of the test draws, none equal to ``val_seed``; ``[]``: no test file.
         codec_low: Lowest softmax reference angle (degrees).
         codec_high: Highest softmax reference angle (degrees).
         codec_units: Softmax units per joint (S).
@@ -178,7 +190,8 @@ class PrimitiveConfig:
     test_segments: int = 4
     noise_std: float = 2.0
     time_jitter: float = 2.0
-    seed: int = 0
+    val_seed: int | None = 0
+    test_seeds: list[int] = dataclasses.field(default_factory=lambda: [1, 2, 3])
     codec_low: float = 0.0
     codec_high: float = 120.0
     codec_units: int = 10
@@ -233,6 +246,16 @@ class PrimitiveConfig:
             raise ValueError(
                 f"need num_test_sequences >= 0 and test_segments >= 1, got {self.num_test_sequences}, "
                 f"{self.test_segments}"
+            )
+        seeds = ([] if self.val_seed is None else [self.val_seed]) + list(self.test_seeds)
+        if any(x < 0 for x in seeds):
+            raise ValueError(f"val_seed and test_seeds must be >= 0, got {self.val_seed} and {self.test_seeds}")
+        if len(set(self.test_seeds)) != len(self.test_seeds):
+            raise ValueError(f"test_seeds contains duplicates: {self.test_seeds}")
+        if self.val_seed in self.test_seeds:
+            raise ValueError(
+                f"test_seeds {self.test_seeds} contains val_seed ({self.val_seed}): the test draws must be "
+                "sequences the validation never saw"
             )
         if self.noise_std < 0 or self.time_jitter < 0:
             raise ValueError(f"noise_std and time_jitter must be >= 0, got {self.noise_std}, {self.time_jitter}")
@@ -489,8 +512,12 @@ def simulate_training(cfg: PrimitiveConfig) -> dict[str, np.ndarray]:
     }
 
 
-def simulate_test(cfg: PrimitiveConfig) -> dict[str, np.ndarray]:
-    """Simulate the ERS test sequences (concatenated, time-warped, with noisy joints).
+def simulate_draw(cfg: PrimitiveConfig, seed: int) -> dict[str, np.ndarray]:
+    """Simulate one draw of ERS sequences (concatenated, time-warped, with noisy joints).
+
+    Args:
+        cfg: Generator settings.
+        seed: Seed of the draw's primitive order, time warps and noise.
 
     Returns:
         Arrays of the ``test.npz`` layout (see :func:`simulate_dataset`).
@@ -498,7 +525,7 @@ def simulate_test(cfg: PrimitiveConfig) -> dict[str, np.ndarray]:
     sim = get_simulator(cfg)
     names = cfg.names
     prims = [Primitive.parse(n) for n in names]
-    seq = np.random.SeedSequence(cfg.seed)
+    seq = np.random.SeedSequence(seed)
     rng_order, rng_warp, rng_noise = (np.random.default_rng(s) for s in seq.spawn(3))
     order = ers_segment_order(len(names), cfg.num_test_sequences, cfg.test_segments, rng_order)
     seg_len = cfg.length
@@ -534,7 +561,42 @@ def simulate_test(cfg: PrimitiveConfig) -> dict[str, np.ndarray]:
         "segments": order,
         "labels": labels,
         "gesture_labels": gesture_index[labels],
+        "draw": np.full(len(order), seed, dtype=np.int64),
     }
+
+
+def concatenate_draws(draws: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """Several draws of :func:`simulate_draw` as one file's arrays (``idxd`` renumbered 0..N-1)."""
+    out = {k: np.concatenate([d[k] for d in draws]) for k in draws[0]}
+    out["idxd"] = np.arange(out["vision"].shape[0], dtype=np.int64)
+    return out
+
+
+def simulate_validation(cfg: PrimitiveConfig) -> dict[str, np.ndarray]:
+    """The validation split: the draw of ``cfg.val_seed``."""
+    if cfg.val_seed is None:
+        raise ValueError("val_seed is null: there is no validation draw to simulate")
+    return simulate_draw(cfg, cfg.val_seed)
+
+
+def simulate_test(cfg: PrimitiveConfig) -> dict[str, np.ndarray]:
+    """The test split: the draws of ``cfg.test_seeds``, concatenated in that order."""
+    if not cfg.test_seeds:
+        raise ValueError("test_seeds is empty: there is no test draw to simulate")
+    return concatenate_draws([simulate_draw(cfg, seed) for seed in cfg.test_seeds])
+
+
+SPLIT_SEEDS = {"train": lambda cfg: [], "val_ers": lambda cfg: [cfg.val_seed], "test": lambda cfg: list(cfg.test_seeds)}
+
+
+def split_files(cfg: PrimitiveConfig) -> tuple[str, ...]:
+    """The files (splits) these settings make: ``train``, then ``val_ers`` and ``test`` where asked for."""
+    ers = cfg.num_test_sequences > 0
+    return (
+        ("train",)
+        + (("val_ers",) if ers and cfg.val_seed is not None else ())
+        + (("test",) if ers and cfg.test_seeds else ())
+    )
 
 
 def _sidecar(cfg: PrimitiveConfig, split: str, arrays: dict[str, np.ndarray], seconds: float) -> dict[str, Any]:
@@ -545,7 +607,7 @@ def _sidecar(cfg: PrimitiveConfig, split: str, arrays: dict[str, np.ndarray], se
         "version": GENERATOR_VERSION,
         "split": split,
         "cache_key": cfg.cache_key(),
-        "seed": cfg.seed,
+        "seeds": SPLIT_SEEDS[split](cfg),
         "config": cfg.to_dict(),
         "primitives": cfg.names,
         "arrays": {k: [list(v.shape), str(v.dtype)] for k, v in arrays.items()},
@@ -556,10 +618,10 @@ def _sidecar(cfg: PrimitiveConfig, split: str, arrays: dict[str, np.ndarray], se
 
 
 def simulate_dataset(config: PrimitiveConfig, out_dir: str | os.PathLike) -> dict[str, Path]:
-    """Simulate the training primitives and the ERS test sequences and save them.
+    """Simulate the training primitives and the ERS validation and test draws and save them.
 
     Files (each written atomically, with a JSON sidecar holding the generator
-    settings, the seed and the cache key):
+    settings, the split's seeds and the cache key):
 
     ``train.npz``: ``vision`` (N, L, H, W) float32 in [-1, 1]; ``motor`` (N, L, 2, S)
     softmax codes of the learner's elbows; ``joints`` (N, L, 2) the learner's elbow
@@ -569,30 +631,27 @@ def simulate_dataset(config: PrimitiveConfig, out_dir: str | os.PathLike) -> dic
     ``left`` / ``right`` / ``both``; ``amplitudes`` (N, 2) peak excursions (degrees) of
     the learner's [left, right]; ``labels`` and ``gesture_labels`` (N, L).
 
-    ``test.npz`` (when ``num_test_sequences`` > 0): the same keys for the
-    concatenated sequences (``joints`` noisy, ``joints_clean`` before the noise),
+    ``val_ers.npz`` (the draw of ``val_seed``) and ``test.npz`` (the draws of
+    ``test_seeds``, concatenated), when ``num_test_sequences`` > 0: the same keys for
+    the concatenated sequences (``joints`` noisy, ``joints_clean`` before the noise),
     ``segments`` (N, test_segments) primitive indices, ``labels`` (N, L) the primitive
-    index of every step, ``gesture_labels`` (N, L) indices into :data:`GESTURES`.
+    index of every step, ``gesture_labels`` (N, L) indices into :data:`GESTURES`,
+    ``draw`` (N,) the seed of each sequence's draw.
 
     Args:
         config: Generator settings.
         out_dir: Output folder (created if missing).
 
     Returns:
-        ``{"train": path, "test": path}`` (``"test"`` only when test sequences are made).
+        split -> path, for the splits of :func:`split_files`.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    make = {"train": simulate_training, "val_ers": simulate_validation, "test": simulate_test}
     paths: dict[str, Path] = {}
-    t0 = time.perf_counter()
-    train = simulate_training(config)
-    paths["train"] = save_sequences(
-        out_dir / "train.npz", sidecar=_sidecar(config, "train", train, time.perf_counter() - t0), **train
-    )
-    if config.num_test_sequences > 0:
+    for split in split_files(config):
         t0 = time.perf_counter()
-        test = simulate_test(config)
-        paths["test"] = save_sequences(
-            out_dir / "test.npz", sidecar=_sidecar(config, "test", test, time.perf_counter() - t0), **test
-        )
+        arrays = make[split](config)
+        side = _sidecar(config, split, arrays, time.perf_counter() - t0)
+        paths[split] = save_sequences(out_dir / f"{split}.npz", sidecar=side, **arrays)
     return paths
