@@ -151,9 +151,9 @@ def checkpoint_of(run_dir: Path, ckpt: str) -> Path:
 
 def load_run(run_dir: Path, ckpt: str, cli_args: list[str]):
     """(model with the checkpoint's weights, its DataModule, the checkpoint path)."""
-    args = ["--config", str(run_config(run_dir)), "--trainer.logger", "false", "--test_after_fit", "false"]
+    config, path = run_config(run_dir), checkpoint_of(run_dir, ckpt)
+    args = ["--config", str(config), "--trainer.logger", "false", "--test_after_fit", "false"]
     cli = PVMDNNCLI(args=args + cli_args, save_config_callback=None)
-    path = checkpoint_of(run_dir, ckpt)
     try:
         load_weights(cli.model, path)
     except (FileNotFoundError, ValueError) as e:

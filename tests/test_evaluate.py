@@ -1,0 +1,158 @@
+"""scripts/evaluate.py on a tiny trained run: its rows are trainer.test's scores, and it resumes."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+from conftest import load_script, tiny_args
+
+from pvmdnn.ers import ERSConfig
+from pvmdnn.evaluation import CONDITIONS, METRICS
+from pvmdnn.lightning_module import PVMDNNModule
+
+evaluate = load_script("evaluate")
+ERS = "{window: 4, iterations: 3, lr: 0.1, layers: {motor: [VS, PF, PM, PS]}, start_intentions: {motor: true}}"
+# the paper's ERS at the run's window, iterations and lr (the run's config is merged with it: say every key)
+PLAIN = "{window: 4, iterations: 3, lr: 0.1, layers: [VF, VM, VS, PF, PM, PS], start_intentions: false}"
+RECOGNITION = "{vision: [VS, PS], motor: [PF, PM, PS]}"
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory, tiny_data_dir) -> Path:
+    tmp = tmp_path_factory.mktemp("evaluate")
+    extra = ["--trainer.max_epochs", "3", "--test_after_fit", "false", "--model.init_args.ers", ERS]
+    cli = load_script("fit").main(
+        tiny_args(tmp, tiny_data_dir, *extra, "--model.init_args.recognition_layers", RECOGNITION)
+    )
+    return Path(cli.trainer.logger.log_dir)
+
+
+@pytest.fixture(scope="module")
+def first(run_dir, tmp_path_factory) -> tuple[Path, list[dict]]:
+    """The ablation on test draw 1."""
+    out = tmp_path_factory.mktemp("results") / "ablation.json"
+    records = evaluate.main(
+        ["--run", str(run_dir), "--ckpt", "last", "--draws", "1", "--out", str(out), "--no-progress"]
+    )
+    return out, records
+
+
+def trainer_test(run_dir: Path, *extra: str) -> dict[str, float]:
+    """scripts/test.py (trainer.test) of the run's last checkpoint on test draw 1 alone."""
+    args = ["--config", str(run_dir / "config.yaml"), "--ckpt_path", str(run_dir / "checkpoints" / "last.ckpt")]
+    args += ["--trainer.logger", "false", "--data.init_args.test_seeds", "[1]", *extra]
+    return {k: float(v) for k, v in load_script("test").main(args).items()}
+
+
+def test_the_ablation_rows_are_the_plain_ers_each_extension_alone_and_all(first):
+    _, records = first
+    rows = {r["row"]: r["settings"] for r in records}
+    assert list(rows) == [
+        evaluate.PLAIN,
+        "paper + layers",
+        "paper + start_intentions",
+        "paper + recognition_layers",
+        evaluate.FULL,
+    ]
+    plain = rows[evaluate.PLAIN]
+    assert plain["ers"] == json.loads(json.dumps(dataclasses.asdict(ERSConfig(window=4, iterations=3, lr=0.1))))
+    assert plain["recognition_layers"] == ["VS", "PS"]
+    for name, changed in (("layers", "layers"), ("start_intentions", "start_intentions")):
+        row = rows[f"paper + {name}"]
+        assert [k for k in plain["ers"] if row["ers"][k] != plain["ers"][k]] == [changed]
+        assert row["ers"][changed] == rows[evaluate.FULL]["ers"][changed]
+    assert rows["paper + recognition_layers"]["ers"] == plain["ers"]
+    assert rows["paper + recognition_layers"]["recognition_layers"] == json.loads(json.dumps(eval_layers()))
+    assert rows[evaluate.FULL]["ers"]["layers"]["motor"] == ["VS", "PF", "PM", "PS"]
+
+
+def eval_layers() -> dict:
+    return {"vision": ["VS", "PS"], "motor": ["PF", "PM", "PS"]}
+
+
+def test_rows_equal_trainer_test_for_the_same_settings(first, run_dir, tmp_path, monkeypatch):
+    out, records = first
+    monkeypatch.chdir(tmp_path)  # scripts/test.py without a logger writes nothing, wherever it runs
+    by_row = {r["row"]: r for r in records}
+    full = trainer_test(run_dir)
+    plain = trainer_test(
+        run_dir, "--model.init_args.ers", PLAIN, "--model.init_args.recognition_layers", "[VS, PS]"
+    )  # fmt: skip
+    for row, metrics in ((evaluate.FULL, full), (evaluate.PLAIN, plain)):
+        scores = by_row[row]["scores"]
+        for condition in CONDITIONS:
+            for metric in METRICS:
+                assert scores[condition][metric] == pytest.approx(
+                    metrics[f"test/{condition}/{metric}"], rel=1e-5, nan_ok=True
+                ), (row, condition, metric)
+    assert full["test/ers_motor/vision_mse"] != pytest.approx(plain["test/ers_motor/vision_mse"], rel=1e-4)
+    # the table's cross-modal ratios are trainer.test's ERS error over its entrainment error
+    ratio = full["test/ers_vision/joint_rmse_deg"] / full["test/entrain_vision/joint_rmse_deg"]
+    frames = full["test/ers_motor/vision_mse"] / full["test/entrain_motor/vision_mse"]
+    table = out.with_suffix(".md").read_text()
+    (line,) = [x for x in table.splitlines() if x.startswith(f"| {evaluate.FULL} |")]
+    cells = [c.strip() for c in line.strip("|").split("|")]
+    assert cells[1:4] == ["1", f"{ratio:.3f}", f"{frames:.3f}"]
+
+
+def test_a_resumed_evaluation_computes_only_the_missing_rows(first, run_dir, tmp_path, monkeypatch):
+    done, before = first
+    out = tmp_path / "ablation.json"
+    shutil.copy(done, out)
+    calls = []
+    original = PVMDNNModule.ers_scores
+
+    def counted(self, batch, *args, **kwargs):
+        calls.append(int(batch["vision"].shape[0]))
+        return original(self, batch, *args, **kwargs)
+
+    monkeypatch.setattr(PVMDNNModule, "ers_scores", counted)
+    args = ["--run", str(run_dir), "--ckpt", "last", "--out", str(out), "--no-progress"]
+    records = evaluate.main([*args, "--draws", "1,2"])
+    assert len(calls) == len(before)  # one per row, for draw 2 only
+    kept = [r for r in records if r["draw"] == 1]
+    assert kept == before  # the finished rows as they were, timing fields included
+    assert [r["row"] for r in records if r["draw"] == 2] == [r["row"] for r in before]
+    assert all(
+        r["seconds"] > 0 and r["finished"] > max(b["finished"] for b in before) for r in records if r["draw"] == 2
+    )
+    saved, mtime = out.read_bytes(), out.stat().st_mtime_ns
+    calls.clear()
+    again = evaluate.main([*args, "--draws", "1,2"])
+    assert calls == [] and again == records
+    assert out.read_bytes() == saved and out.stat().st_mtime_ns == mtime
+    # the table gives mean (min-max) over the two draws
+    line = [x for x in out.with_suffix(".md").read_text().splitlines() if x.startswith(f"| {evaluate.PLAIN} |")][0]
+    values = [r["ratios"]["vision_to_joints"] for r in records if r["row"] == evaluate.PLAIN]
+    assert f"{sum(values) / 2:.3f} ({min(values):.3f}–{max(values):.3f})" in line
+
+
+def test_runs_mode_compares_trainings_on_the_plain_and_the_full_rows(run_dir, tmp_path):
+    copy = tmp_path / "copy"
+    shutil.copytree(run_dir, copy)
+    out = tmp_path / "runs.json"
+    records = evaluate.main(
+        ["--runs", str(run_dir), str(copy), "--ckpt", "last", "--draws", "2", "--out", str(out), "--no-progress"]
+    )
+    assert [(Path(r["run"]), r["row"]) for r in records] == [
+        (run_dir, evaluate.PLAIN),
+        (run_dir, evaluate.FULL),
+        (copy, evaluate.PLAIN),
+        (copy, evaluate.FULL),
+    ]
+    assert records[0]["scores"] == records[2]["scores"] and records[1]["scores"] == records[3]["scores"]
+    table = out.with_suffix(".md").read_text()
+    assert table.splitlines()[0].startswith("| run | ERS | draws |") and str(copy) in table
+
+
+def test_bad_arguments_are_refused(run_dir, tmp_path):
+    with pytest.raises(SystemExit, match="draws"):
+        evaluate.main(["--run", str(run_dir), "--ckpt", "last", "--draws", "9", "--out", str(tmp_path / "x.json")])
+    with pytest.raises(SystemExit, match="best-"):
+        evaluate.main(["--run", str(run_dir), "--out", str(tmp_path / "x.json")])  # 3 teacher-forced epochs: no best
+    with pytest.raises(SystemExit, match="config.yaml"):
+        evaluate.main(["--run", str(tmp_path), "--out", str(tmp_path / "x.json")])
