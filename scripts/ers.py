@@ -1,7 +1,7 @@
 """Run one ERS condition on one sequence and draw the paper's Fig. 3 / Fig. 4 analogues.
 
     python scripts/ers.py --config CONFIG --ckpt_path CKPT [--condition ers_vision] \
-        [--sequence 0] [--npz my.npz] [--window 30 --iterations 50 --lr 0.1] [--layers ...] \
+        [--sequence 0] [--split test|val] [--npz my.npz] [--window 30 --iterations 50 --lr 0.1] [--layers ...] \
         [--subspace VS:32 [--subspace_prior 1.0]] [--start_intentions] [--proposals] [--steps N] [--out DIR]
 
 Writes ``<out>/fig3_<condition>.png`` (observed vs. predicted frames over time, joint
@@ -41,7 +41,8 @@ def parse(argv: list[str] | None) -> tuple[argparse.Namespace, list[str]]:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], add_help=True)
     p.add_argument("--condition", default="ers_vision", choices=list(CONDITIONS))
     p.add_argument("--sequence", type=int, default=0, help="index of the sequence in the file")
-    p.add_argument("--npz", default=None, help="an .npz in the core layout (default: the ERS test set)")
+    p.add_argument("--npz", default=None, help="an .npz in the core layout (default: the split's file)")
+    p.add_argument("--split", default="test", choices=("test", "val"), help="the ERS test or validation split")
     p.add_argument("--window", type=int, default=30)
     p.add_argument("--iterations", type=int, default=50)
     p.add_argument("--lr", type=float, default=0.1)
@@ -106,8 +107,7 @@ def main(argv: list[str] | None = None) -> dict:
     if opts.npz:
         data = load_sequences(opts.npz, dm.image_size, dm.num_joints, dm.softmax_units)
     else:
-        dm.setup("test")
-        data = dm._test
+        data = dm.split_data(opts.split)
     if not 0 <= opts.sequence < data.num_sequences:
         raise SystemExit(f"--sequence {opts.sequence}: the file has {data.num_sequences} sequences")
     ds = SequenceDataset(data, codec)
