@@ -66,6 +66,11 @@ class ERSEvaluation(L.Callback):
         if not due(trainer, self.every_n_epochs):
             return
         dm = trainer.datamodule
+        if not hasattr(dm, "val_ers_dataloader"):
+            raise TypeError(
+                f"callbacks.ERSEvaluation needs a DataModule with ERS validation sequences (val_ers_dataloader(), "
+                f"e.g. datamodules.SequenceDataModule with val_ers_path); got {type(dm).__name__}"
+            )
         val = whole_set(dm.val_ers_dataloader(), pl_module.device)
         val = {k: v[: self.num_sequences] for k, v in val.items()}
         config = self.config_for(pl_module)
