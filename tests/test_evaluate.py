@@ -156,3 +156,13 @@ def test_bad_arguments_are_refused(run_dir, tmp_path):
         evaluate.main(["--run", str(run_dir), "--out", str(tmp_path / "x.json")])  # 3 teacher-forced epochs: no best
     with pytest.raises(SystemExit, match="config.yaml"):
         evaluate.main(["--run", str(tmp_path), "--out", str(tmp_path / "x.json")])
+
+
+def test_a_run_config_of_an_earlier_version_is_read_with_val_seed(tmp_path):
+    import yaml
+
+    (tmp_path / "config.yaml").write_text(yaml.safe_dump({"data": {"init_args": {"seed": 0, "length": 16}}}))
+    fixed = evaluate.run_config(tmp_path)
+    assert fixed != tmp_path / "config.yaml"  # the run's own file is left as it is
+    assert yaml.safe_load(fixed.read_text())["data"]["init_args"] == {"val_seed": 0, "length": 16}
+    assert "seed" in yaml.safe_load((tmp_path / "config.yaml").read_text())["data"]["init_args"]
