@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import json
 
 import pytest
 import torch
-from conftest import TINY_IMAGE, smooth_sequences, tiny_network
+from conftest import TINY_IMAGE, load_script, smooth_sequences, tiny_args, tiny_network
 from test_ers import LENGTH, trained  # noqa: F401  (trained: the module's fixture)
 
 from pvmdnn.codec import SoftmaxCodec
@@ -277,3 +278,40 @@ def test_experiment2_reports_the_mean_iterations_of_the_ers_conditions():
         mean = float(results[condition].iterations[:, 1:].double().mean())
         assert scores[condition]["ers_iterations"] == pytest.approx(mean)
         assert 1.0 <= mean < 6.0
+
+
+def test_the_convergence_script_compares_the_criteria_on_a_trained_run(tmp_path, tiny_data_dir, capsys):
+    cli = load_script("fit").main(
+        tiny_args(tmp_path, tiny_data_dir, "--trainer.max_epochs", "2", "--test_after_fit", "false")
+    )
+    out = tmp_path / "conv.json"
+    result = load_script("ers_convergence").main(
+        [
+            "--run",
+            cli.trainer.logger.log_dir,
+            "--ckpt",
+            "last",
+            "--window",
+            "3",
+            "--iterations",
+            "4",
+            "--steps",
+            "8",
+            "--stop_improvement",
+            "0.5",
+            "--stop_error",
+            "1e9",
+            "--data.init_args.data_dir",
+            str(tiny_data_dir),
+            "--out",
+            str(out),
+        ]
+    )
+    rows = {(r["criterion"], r["keep_moments"]): r["scores"] for r in result["rows"]}
+    assert set(rows) == {(c, k) for c in ("fixed", "improvement 0.5", "error 1e+09") for k in (False, True)}
+    for keep in (False, True):
+        assert rows[("fixed", keep)]["ers_vision"]["ers_iterations"] == 4.0
+        assert rows[("error 1e+09", keep)]["ers_motor"]["ers_iterations"] == 1.0  # at least one update
+        assert 1.0 <= rows[("improvement 0.5", keep)]["ers_vision"]["ers_iterations"] <= 4.0
+    assert json.loads(out.read_text())["iterations"] == 4
+    assert "improvement 0.5" in capsys.readouterr().out
