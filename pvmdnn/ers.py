@@ -53,6 +53,14 @@ Design choices (documented deviations / specifics):
   (s > 0) can jump to a state along the training primitives' closed-loop runs, where that state
   explains the window's observations better than the warm start (:meth:`ErrorRegression.propose`);
   none while the window is as long as those runs.
+* Optional, not in the paper (``ERSConfig.stop_error``, ``stop_improvement``): convergence-aware ERS stops
+  an element's updates once its window error is low enough or no longer improves (at least one update,
+  ``iterations`` the most); a stopped element is frozen (:class:`ElementAdam`) and left out of the
+  window's later rollouts. ``ERSResult.iterations`` records the updates run.
+* Optional, not in the paper (``ERSConfig.budget_ms``): anytime ERS stops a time step's updates once its
+  wall-time budget is spent (at least one update), by an injectable clock.
+* :meth:`ErrorRegression.begin` / :meth:`ErrorRegression.advance` are one time step of the loop, shared by
+  :meth:`ErrorRegression.run` and the streaming :class:`pvmdnn.online_ers.OnlineERS`.
 * Losses are summed over the batch and Adam is element-wise, so batch elements are
   independent: a batch gives the same result as running its elements one by one (up to
   floating-point summation order), and several conditions can run in one batch via
@@ -114,7 +122,8 @@ class ERSConfig:
 
     Args:
         window: Window size W (steps of the immediate past), >= 1.
-        iterations: Adam updates of U_{t-W} per time step, >= 1.
+        iterations: Adam updates of U_{t-W} per time step, >= 1 (the most, where ``stop_error``,
+            ``stop_improvement`` or ``budget_ms`` stop them earlier).
         lr: Adam learning rate, > 0 and finite.
         modality: Which prediction error is minimised: ``"vision"`` (E_V), ``"motor"`` (E_P)
             or ``"both"`` (w_V E_V + w_P E_P). Can be overridden per batch element in

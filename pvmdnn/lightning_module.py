@@ -571,7 +571,8 @@ class PVMDNNModule(L.LightningModule):
     def test_step(self, batch: dict[str, Tensor], batch_idx: int) -> None:
         """Experiment 2: ERS (visual / proprioceptive PE) and sensory entrainment on test sequences.
 
-        Logs ``test/<condition>/{vision_mse, joint_rmse_deg, recognition_acc, gesture_type_acc}``,
+        Logs ``test/<condition>/{vision_mse, joint_rmse_deg, recognition_acc, gesture_type_acc}`` (and
+        ``ers_iterations``, the mean Adam updates per step, for the ERS conditions),
         and, where every step carries its primitive's label, the yardsticks of :func:`replay_scores`
         as ``test/replay/...`` and ``test/primitive_mean/...``. Runs with gradients even under
         Lightning's inference mode (inputs are cloned out of it).

@@ -12,7 +12,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pvmdnn.cli import PVMDNNCLI  # noqa: E402
-from pvmdnn.evaluation import METRICS  # noqa: E402
+from pvmdnn.evaluation import ERS_METRICS, METRICS  # noqa: E402
 
 
 def format_table(metrics: dict[str, float]) -> str:
@@ -22,10 +22,11 @@ def format_table(metrics: dict[str, float]) -> str:
         parts = key.split("/")
         if len(parts) == 3 and parts[0] == "test":
             rows.setdefault(parts[1], {})[parts[2]] = float(value)
-    header = f"{'condition':<16}" + "".join(f"{m:>18}" for m in METRICS)
+    columns = (*METRICS, *ERS_METRICS)  # ers_iterations: NaN for entrainment
+    header = f"{'condition':<16}" + "".join(f"{m:>18}" for m in columns)
     lines = [header, "-" * len(header)]
     for condition, values in rows.items():
-        lines.append(f"{condition:<16}" + "".join(f"{values.get(m, float('nan')):>18.4f}" for m in METRICS))
+        lines.append(f"{condition:<16}" + "".join(f"{values.get(m, float('nan')):>18.4f}" for m in columns))
     return "\n".join(lines)
 
 
