@@ -62,7 +62,8 @@ def test_ers_script_writes_figures_and_a_gif(run_dir, tmp_path, capsys):
             str(tmp_path),
         ]
     )
-    assert set(scores) == {"vision_mse", "joint_rmse_deg", "recognition_acc", "gesture_type_acc"}
+    assert set(scores) == {"vision_mse", "joint_rmse_deg", "recognition_acc", "gesture_type_acc", "ers_iterations"}
+    assert scores["ers_iterations"] == 2.0  # the mean Adam updates per step (t >= 1)
     assert "step 12/12" in capsys.readouterr().out  # progress
     for name in ("fig3_ers_vision.png", "fig4_ers_vision.png"):
         assert Image.open(tmp_path / name).size[0] > 300
