@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import lightning as L
 import numpy as np
+from lightning.pytorch.utilities import rank_zero_info
 from matplotlib.figure import Figure
 
 from callbacks._common import check_period, due, figure_writers
@@ -69,7 +70,8 @@ def pca_figure(result: dict, names: list[str], gestures: list[str], title: str) 
     ev = result["explained_variance"]
     ax.set_xlabel(f"PC1 ({ev[0]:.0%})")
     ax.set_ylabel(f"PC2 ({ev[1]:.0%})")
-    ax.set_title(f"{title}  silhouette {result['silhouette']:.2f}", fontsize=9)
+    sil = result["silhouette"]
+    ax.set_title(f"{title}  silhouette {sil:.2f}" if np.isfinite(sil) else title, fontsize=9)
     ax.legend(fontsize=7)
     fig.tight_layout()
     return fig
@@ -80,7 +82,9 @@ class InitialStatePCA(L.Callback):
 
     Logs ``val/pca/<layer>/explained_variance_pc1``, ``.../explained_variance_pc2`` and
     ``.../silhouette`` (gesture types in the PC1-PC2 plane) as scalars, and a scatter figure with
-    primitive names to every logger that takes figures.
+    primitive names to every logger that takes figures. The silhouette is left out (not logged as
+    NaN) where it is undefined: fewer than 3 training sequences, or a single gesture type (a file
+    without ``gesture``); the first such epoch logs one line saying why.
 
     Args:
         every_n_epochs: Run on every n-th validation epoch.
@@ -90,6 +94,7 @@ class InitialStatePCA(L.Callback):
     def __init__(self, every_n_epochs: int = 1, layers: tuple[str, ...] = ("VS", "PS")) -> None:
         self.every_n_epochs = check_period("InitialStatePCA", every_n_epochs)
         self.layers = tuple(layers)
+        self._told = False
 
     def on_validation_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         if not due(trainer, self.every_n_epochs):
@@ -102,7 +107,15 @@ class InitialStatePCA(L.Callback):
             ev = result["explained_variance"]
             pl_module.log(f"val/pca/{layer}/explained_variance_pc1", float(ev[0]), sync_dist=True)
             pl_module.log(f"val/pca/{layer}/explained_variance_pc2", float(ev[1]), sync_dist=True)
-            pl_module.log(f"val/pca/{layer}/silhouette", result["silhouette"], sync_dist=True)
+            if np.isfinite(result["silhouette"]):
+                pl_module.log(f"val/pca/{layer}/silhouette", result["silhouette"], sync_dist=True)
+            elif not self._told:
+                self._told = True
+                types = len(set(info["gesture"]))
+                rank_zero_info(
+                    f"InitialStatePCA: no silhouette ({n} training sequences, {types} gesture type(s): it needs "
+                    "at least 3 sequences of at least 2 types); explained variance only"
+                )
             if trainer.is_global_zero:
                 for writer in figure_writers(trainer):
                     fig = pca_figure(result, info["names"], info["gesture"], f"initial states of {layer}")

@@ -108,7 +108,9 @@ class PrimitivesDataModule(SequenceDataModule):
         num_workers: int = 0,
         isolate_renderer: bool = True,
     ) -> None:
-        super().__init__(None, None, None, batch_size, codec_low, codec_high, codec_width, num_workers)
+        # the simulator's codec is known: pass its width, so the codes are never fitted
+        width = codec_width if codec_width is not None else (codec_high - codec_low) / (softmax_units - 1)
+        super().__init__(None, None, None, batch_size, codec_low, codec_high, width, num_workers)
         self.config = PrimitiveConfig(
             length=length,
             cycles=cycles,

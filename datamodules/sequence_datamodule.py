@@ -8,10 +8,15 @@ from typing import Any
 import lightning as L
 import numpy as np
 import torch
+from lightning.pytorch.utilities import rank_zero_info, rank_zero_warn
 from torch.utils.data import DataLoader, Dataset
 
-from datamodules.sequences import SequenceData, load_sequences
-from pvmdnn.codec import SoftmaxCodec
+from datamodules.sequences import DataFileError, SequenceData, load_sequences
+from pvmdnn.codec import CodecFit, CodecFitError, SoftmaxCodec, fit_codec
+
+CODEC_WIDTH_KEY = "data.init_args.codec_width"
+#: Largest relative difference between the training codec's width and a val / test file's own.
+CODEC_WIDTH_TOLERANCE = 0.02
 
 
 class SequenceDataset(Dataset):
@@ -53,6 +58,14 @@ class SequenceDataModule(L.LightningDataModule):
     ``num_sequences``, ``codec_kwargs``) are read from the training file and linked
     into the model by ``scripts/fit.py``.
 
+    The softmax codec (which decodes ``motor`` to angles where a file has no ``joints``, and the
+    network's predictions always) is, in this order: the configured ``codec_width`` over
+    [``codec_low``, ``codec_high``]; the training file's ``codec`` array (files written by this
+    project); else σ fitted from the training codes (:func:`~pvmdnn.codec.fit_codec`), logged with
+    the fit's residual (``codec_source`` says which, ``codec_fit`` holds the fit). Codes that are
+    not a Gaussian softmax over evenly spaced references are refused, naming the file and key.
+    Val and test files must agree with that codec (their ``codec`` array or their own fitted width).
+
     Args:
         train_path: Training sequences (one learned initial state each).
         val_path: Validation sequences; defaults to the training file (generation checks).
@@ -60,7 +73,8 @@ class SequenceDataModule(L.LightningDataModule):
         batch_size: Sequences per batch; ``None`` puts all of them in one batch.
         codec_low: Lowest softmax reference angle (degrees).
         codec_high: Highest softmax reference angle (degrees).
-        codec_width: Softmax Gaussian width (degrees); ``None``: the reference spacing.
+        codec_width: Softmax Gaussian width σ (degrees); ``None``: the training file's ``codec``
+            array, else fitted from its codes.
         num_workers: DataLoader workers.
     """
 
@@ -84,6 +98,8 @@ class SequenceDataModule(L.LightningDataModule):
         self.batch_size = batch_size
         self.codec = SoftmaxCodec(codec_low, codec_high, 10, codec_width)  # units fixed on load
         self._codec_args = (codec_low, codec_high, codec_width)
+        self.codec_source: str | None = None  # "config", "file" or "fit", once the training file is read
+        self.codec_fit: CodecFit | None = None
         self.num_workers = num_workers
         self._train: SequenceData | None = None
         self._val: SequenceData | None = None
@@ -100,9 +116,32 @@ class SequenceDataModule(L.LightningDataModule):
             if self.train_path is None:
                 raise ValueError("data.train_path is not set: give the training .npz file")
             self._train = load_sequences(self.train_path)
-            low, high, width = self._codec_args
-            self.codec = SoftmaxCodec(low, high, self._train.softmax_units, width)
+            self.codec, self.codec_source, self.codec_fit = self._resolve_codec(self._train)
         return self._train
+
+    def _resolve_codec(self, data: SequenceData) -> tuple[SoftmaxCodec, str, CodecFit | None]:
+        """(codec, source, fit) of the training file: the configured width, the file's, or a fit."""
+        low, high, width = self._codec_args
+        if width is not None:
+            return SoftmaxCodec(low, high, data.softmax_units, width), "config", None
+        if data.codec is not None:
+            rank_zero_info(f"{data.path}: softmax codec from the file's 'codec' array: {data.codec}")
+            return data.codec, "file", None
+        try:
+            fit = fit_codec(data.motor, low, high)
+        except CodecFitError as e:
+            raise DataFileError(
+                f"{data.path} [key 'motor']: cannot read a softmax codec from the codes: {e}. Expected Gaussian "
+                f"softmax groups over {data.softmax_units} evenly spaced references {low:g}..{high:g} "
+                f"(data.init_args.codec_low / codec_high); give the width as {CODEC_WIDTH_KEY} if it is known"
+            ) from e
+        rank_zero_info(f"{data.path}: no 'codec' array and no {CODEC_WIDTH_KEY}: {fit.describe()}; decoding with it")
+        if fit.peak_outside > 0.05:
+            rank_zero_warn(
+                f"{data.path} [key 'motor']: {fit.peak_outside:.0%} of the softmax groups peak more than one "
+                f"reference spacing outside {low:g}..{high:g}: check data.init_args.codec_low / codec_high"
+            )
+        return fit.codec, "fit", fit
 
     @property
     def image_size(self) -> tuple[int, int]:
@@ -123,7 +162,7 @@ class SequenceDataModule(L.LightningDataModule):
     @property
     def codec_kwargs(self) -> dict[str, Any]:
         _ = self.train_data
-        return {"low": self.codec.low, "high": self.codec.high, "units": self.codec.units, "width": self.codec.width}
+        return self.codec.kwargs
 
     @property
     def sequence_info(self) -> dict[str, list[str]]:
@@ -139,7 +178,29 @@ class SequenceDataModule(L.LightningDataModule):
     # ----------------------------------------------------------------- loaders
     def _load_like_train(self, path: str | Path) -> SequenceData:
         t = self.train_data
-        return load_sequences(path, image_size=t.image_size, num_joints=t.num_joints, softmax_units=t.softmax_units)
+        data = load_sequences(path, image_size=t.image_size, num_joints=t.num_joints, softmax_units=t.softmax_units)
+        self._check_codec(data)
+        return data
+
+    def _check_codec(self, data: SequenceData) -> None:
+        """Refuse a val / test file whose codes were made with another codec than the training codec."""
+        c = self.codec
+        if data.codec is not None:
+            same = np.allclose(data.codec.as_array(), c.as_array(), rtol=1e-6, atol=1e-9)
+            if not same:
+                raise DataFileError(
+                    f"{data.path} [key 'codec']: the file's codec {data.codec} differs from the training codec {c}"
+                )
+            return
+        try:
+            own = fit_codec(data.motor, c.low, c.high).codec.width
+        except CodecFitError as e:
+            raise DataFileError(f"{data.path} [key 'motor']: cannot read a softmax codec from the codes: {e}") from e
+        if abs(own - c.width) > CODEC_WIDTH_TOLERANCE * c.width:
+            raise DataFileError(
+                f"{data.path} [key 'motor']: the codes have width σ = {own:.4g}, the training codec {c} "
+                f"(σ = {c.width:.4g}): the two files were encoded differently"
+            )
 
     def setup(self, stage: str | None = None) -> None:
         _ = self.train_data

@@ -12,7 +12,11 @@ key            shape / dtype        meaning
 ``names``      (N,) str             optional primitive / sequence names
 ``gesture``    (N,) str             optional gesture type (e.g. left, right, both)
 ``labels``     (N, L) int           optional per-step primitive label (ERS test data)
+``codec``      (4,) float           optional softmax codec of ``motor``: low, high, units, width σ
 =============  ===================  =====================================================
+
+Files written by this project carry ``codec``, so they are decoded without fitting; for a file
+without it (the authors' release) the loader fits σ from the codes (:func:`pvmdnn.codec.fit_codec`).
 """
 
 from __future__ import annotations
@@ -27,9 +31,10 @@ from typing import Any
 import numpy as np
 
 from pvmdnn.atomic import atomic_open
+from pvmdnn.codec import SoftmaxCodec
 
 REQUIRED_KEYS = ("vision", "motor")
-RANKS = {"vision": 4, "motor": 4, "idxd": 1, "joints": 3, "names": 1, "gesture": 1, "labels": 2}
+RANKS = {"vision": 4, "motor": 4, "idxd": 1, "joints": 3, "names": 1, "gesture": 1, "labels": 2, "codec": 1}
 
 
 class DataFileError(ValueError):
@@ -49,6 +54,7 @@ class SequenceData:
     gesture: list[str] | None = None
     labels: np.ndarray | None = None
     extra: dict[str, np.ndarray] = field(default_factory=dict)
+    codec: SoftmaxCodec | None = None
 
     @property
     def num_sequences(self) -> int:
@@ -164,6 +170,17 @@ def load_sequences(
     labels = arrays.pop("labels", None)
     if labels is not None and labels.shape != (n, length):
         raise _fail(path, "labels", f"expected shape {(n, length)}, got {labels.shape}")
+    codec = None
+    if "codec" in arrays:
+        a = arrays.pop("codec")
+        if a.shape != (4,) or not np.issubdtype(a.dtype, np.number) or not np.isfinite(a).all():
+            raise _fail(path, "codec", f"expected 4 finite numbers (low, high, units, width), got {a.shape} {a.dtype}")
+        try:
+            codec = SoftmaxCodec.from_array(a)
+        except ValueError as e:
+            raise _fail(path, "codec", str(e)) from e
+        if codec.units != motor.shape[3]:
+            raise _fail(path, "codec", f"says {codec.units} units per joint but 'motor' has {motor.shape[3]}")
     names = gesture = None
     for key in ("names", "gesture"):
         a = arrays.pop(key, None)
@@ -174,16 +191,24 @@ def load_sequences(
                 names = [str(s) for s in a]
             else:
                 gesture = [str(s) for s in a]
-    return SequenceData(path, vision, motor, idxd.astype(np.int64), joints, names, gesture, labels, arrays)
+    return SequenceData(path, vision, motor, idxd.astype(np.int64), joints, names, gesture, labels, arrays, codec)
 
 
-def save_sequences(path: str | os.PathLike, sidecar: dict[str, Any] | None = None, **arrays: np.ndarray) -> Path:
+def save_sequences(
+    path: str | os.PathLike,
+    sidecar: dict[str, Any] | None = None,
+    codec: SoftmaxCodec | None = None,
+    **arrays: np.ndarray,
+) -> Path:
     """Write arrays as `.npz` atomically (temporary file in the same folder, then rename).
 
-    A JSON sidecar (``<name>.json``) is written the same way when given. A killed
-    writer leaves either the old file or none, never a half file.
+    ``codec`` (the codec that made ``motor``) is stored as the ``codec`` array, so the file is read
+    back without fitting. A JSON sidecar (``<name>.json``) is written the same way when given. A
+    killed writer leaves either the old file or none, never a half file.
     """
     path = Path(path)
+    if codec is not None:
+        arrays["codec"] = codec.as_array()
     with atomic_open(path, "wb") as f:
         np.savez(f, **arrays)
     if sidecar is not None:

@@ -23,6 +23,12 @@ class PVMDNNCLI(LightningCLI):
     (run ``trainer.test``, the ERS scores, after training). Both are saved with the run's
     config, so a saved ``config.yaml`` can be passed back as ``--config``.
 
+    A softmax codec that the datamodule fitted from the training codes (``codec_source == "fit"``)
+    is written into the run's saved config as ``data.init_args.codec_width`` (the model holds it in
+    ``model.init_args.codec``, which the link fills and the saved config leaves out), so the
+    saved config rebuilds the same codec without fitting, and the checkpoint holds it as the
+    model's ``codec`` hyperparameter.
+
     ``--ckpt_path last`` resumes the newest ``version_*/checkpoints/last.ckpt`` of the configured
     TensorBoard logger (``save_dir``/``name``) and keeps logging into that version; the resumed
     run's config is saved beside the first as ``config.resume<k>.yaml`` (nothing is overwritten).
@@ -47,6 +53,14 @@ class PVMDNNCLI(LightningCLI):
             default=True,
             help="Run trainer.test (ERS scores) on the best checkpoint after fitting.",
         )
+
+    def instantiate_classes(self) -> None:
+        super().instantiate_classes()
+        dm = getattr(self, "datamodule", None)
+        if getattr(dm, "codec_source", None) == "fit":
+            data = self.config.get("data")
+            if data is not None and data.get("init_args") is not None:
+                data.init_args.codec_width = float(dm.codec.width)
 
     def before_instantiate_classes(self) -> None:
         if self.config.get("ckpt_path") != "last":

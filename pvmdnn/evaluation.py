@@ -325,13 +325,17 @@ def recognition_scores(
 
     Args:
         result: ERS or entrainment result recording the target's layers.
-        labels: True primitive label of every step, (B, >= T').
-        target: The reference; ``None`` (or unlabelled steps) gives NaN.
+        labels: True primitive label of every step, (B, >= T'); -1 where unknown.
+        target: The reference; ``None`` gives no scores.
         skip: Steps left out at the start of every segment (the window W).
+
+    Returns:
+        The two scores, or ``{}`` (not NaN) without a reference or where a step has no label (a test
+        file without ``labels``): recognition is not scored then.
     """
     labels = labels[:, : result.vision.shape[1]]
     if target is None or not bool((labels >= 0).all()):
-        return {"recognition_acc": math.nan, "gesture_type_acc": math.nan}
+        return {}
     pred = nearest_labels(target.reference, result.activations)  # (B, T')
     return {
         "recognition_acc": segment_accuracy(pred, labels, skip=skip),
@@ -589,7 +593,8 @@ def experiment2_scores(
         batch: ``vision`` (B, L, H, W), ``motor`` (B, L, D, S), ``joints`` (B, L, D), ``labels`` (B, L).
         config: ERS settings (W, iterations, lr, ...).
         target: Recognition reference, or one per condition (:func:`recognition_targets`); ``None``
-            skips recognition (NaN scores).
+            skips recognition (no ``recognition_acc`` / ``gesture_type_acc`` keys, as for unlabelled
+            test sequences).
         conditions: A subset of :data:`CONDITIONS`.
         steps: ERS time steps per sequence (default: all but the last frame).
         progress: Passed to :meth:`ErrorRegression.run`.

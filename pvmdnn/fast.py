@@ -552,7 +552,7 @@ def _adjoint_weight(plan: Plan, adj: dict, W: dict[str, Tensor]) -> Tensor:
 class _Rollout(torch.autograd.Function):
     @staticmethod
     def forward(ctx, meta, *tensors):  # noqa: C901 - one loop, kept flat for speed
-        plan, steps, vision_ext, motor_ext, rec, cl, beta = meta
+        plan, steps, vision_ext, motor_ext, rec, cl, beta, lat_prev = meta
         tf_v, tf_m = beta > 0 and not vision_ext, beta > 0 and not motor_ext  # teacher forcing
         nw = len(WEIGHT_NAMES)
         W = dict(zip(WEIGHT_NAMES, tensors[:nw]))
@@ -645,7 +645,7 @@ class _Rollout(torch.autograd.Function):
             _act(conv_out(wf_new), Xt[t + 1])
             # proprioception (+ lateral from V_S at t)
             cp = torch.addmm(b_p, wpx, W_pT)
-            cp[:, sl_s].addmm_(ws_new.reshape(B, -1), K_v2p)
+            cp[:, sl_s].addmm_((ws if lat_prev else ws_new).reshape(B, -1), K_v2p)  # V_S at t-1 or t
             up = torch.addcmul(cp, al_p, up, out=UPt[t])
             wp_new = _act(up, wp_state[t + 1])
             logits = torch.addmm(b_mo, wp_new[:, :n_f], W_moT).view(B, plan.joints, plan.softmax)
@@ -663,7 +663,7 @@ class _Rollout(torch.autograd.Function):
     def backward(ctx, gX, gML, gWF, gWM, gWS, gWP, gUF, gUM, gUS, gUP):  # noqa: C901
         # The loop carries q = 2 dL/d(drive) of each layer (tanh(ũ/2)' = (1 - w²)/2), so that a
         # layer's update is one tanh_backward and one add; the adjoint kernels carry the 1/2.
-        plan, steps, vision_ext, motor_ext, rec, cl, beta = ctx.meta
+        plan, steps, vision_ext, motor_ext, rec, cl, beta, lat_prev = ctx.meta
         tf_v, tf_m = beta > 0 and not vision_ext, beta > 0 and not motor_ext
         nw = len(WEIGHT_NAMES)
         saved = ctx.saved_tensors
@@ -762,7 +762,8 @@ class _Rollout(torch.autograd.Function):
             g_p_t = gin[:, n_p:]
             if GP is not None and keep_p and qp.data_ptr() != GP[t].data_ptr():
                 GP[t] = qp
-            gws.add_(torch.mm(qp[:, sl_s], K_v2pT).view(B, c_s, *plan.sz_s))
+            if not lat_prev:  # P_S at t read V_S at t: its gradient joins V_S's at this step
+                gws.add_(torch.mm(qp[:, sl_s], K_v2pT).view(B, c_s, *plan.sz_s))
             # vision head
             gx = gX[t] if gX is not None else None
             if g_x_next is not None:
@@ -792,6 +793,8 @@ class _Rollout(torch.autograd.Function):
             gwm += adj_ms(qs)
             gws = adj_s(qs)
             gws += adj_sm(qm)
+            if lat_prev:  # P_S at t read V_S at t-1
+                gws += torch.mm(qp[:, sl_s], K_v2pT).view(B, c_s, *plan.sz_s)
             gwp[:, sl_s] += torch.mm(qs.reshape(B, -1), K_p2vT)
             # inputs of step t
             if not vision_ext and (t > 0 or need_x):
@@ -830,7 +833,7 @@ class _Rollout(torch.autograd.Function):
             x_in = x_ext[:T] if vision_ext else X[:T]  # what entered the V_F drive at each step
             if tf_v:
                 x_in = torch.add(X[:T] * (1.0 - beta), x_ext[:T], alpha=beta)
-            gw = _weight_grads(plan, W, need, T, x_in, WF, WM, WS, WP, X, GF, GM, GS, GP, GX, GL)
+            gw = _weight_grads(plan, W, need, T, x_in, WF, WM, WS, WP, X, GF, GM, GS, GP, GX, GL, lat_prev)
         return (None, *[gw[n] for n in WEIGHT_NAMES], *grads_state, gx_ext, gp_ext)
 
 
@@ -875,7 +878,9 @@ def _src_wgrad(gout: Tensor, src: Tensor, omin: tuple[int, int], taps: tuple[int
     return g
 
 
-def _weight_grads(plan, W, need, T, x_in, WF, WM, WS, WP, X, GF, GM, GS, GP, GX, GL) -> dict[str, Tensor | None]:
+def _weight_grads(
+    plan, W, need, T, x_in, WF, WM, WS, WP, X, GF, GM, GS, GP, GX, GL, lat_prev: bool = False
+) -> dict[str, Tensor | None]:
     """Gradients of the derived weights: each one batched op over all T·B steps."""
     gw = dict.fromkeys(WEIGHT_NAMES)
     n_f, n_m, n_ps = plan.units
@@ -917,7 +922,8 @@ def _weight_grads(plan, W, need, T, x_in, WF, WM, WS, WP, X, GF, GM, GS, GP, GX,
         gw["K_p2v"] = WP[:T, :, n_f + n_m : n_p].flatten(0, 1).t() @ gs2.flatten(1)
     gp2 = GP.flatten(0, 1)
     if need["K_v2p"]:
-        gw["K_v2p"] = WS[1:].flatten(0, 1).flatten(1).t() @ gp2[:, n_f + n_m :]
+        ws_lat = WS[:T] if lat_prev else WS[1:]  # the V_S that P_S read at each step
+        gw["K_v2p"] = ws_lat.flatten(0, 1).flatten(1).t() @ gp2[:, n_f + n_m :]
     if need["W_p"]:
         gw["W_p"] = gp2.t() @ WP[:T].flatten(0, 1)
     if need["b_p"]:
@@ -968,7 +974,7 @@ def fast_rollout(
     x_ext = x_ext.unflatten(0, (tv, B))
     p_ext = motor[:, :tm].transpose(0, 1).reshape(tm, B, plan.n_in)
     rec = tuple(any(k in record for k in group) for group in (("VF",), ("VM",), ("VS",), PROPRIO_LAYERS))
-    meta = (plan, T, bool(vision_ext), bool(motor_ext), rec, cl, beta)
+    meta = (plan, T, bool(vision_ext), bool(motor_ext), rec, cl, beta, net.lateral_timing == "previous")
     vis_out, ML, WF, WM, WS, WP, UF, UM, US, UP = _Rollout.apply(
         meta, *[Wd[n] for n in WEIGHT_NAMES], uf0, um0, us0, up0, wf0, wm0, ws0, wp0, x_ext, p_ext
     )

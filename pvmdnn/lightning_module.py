@@ -10,6 +10,7 @@ from typing import Any
 import lightning as L
 import torch
 from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
+from lightning.pytorch.utilities import rank_zero_info
 from torch import Tensor
 
 from pvmdnn.codec import SoftmaxCodec
@@ -27,11 +28,13 @@ from pvmdnn.evaluation import (
 from pvmdnn.network import (
     FAST_LAYERS,
     LAYERS,
+    LOSS_REDUCTIONS,
     PROPRIO_LAYERS,
     PVMDNN,
     SLOW_LAYERS,
     Rollout,
     prediction_errors,
+    reduce_errors,
     swap_partners,
 )
 
@@ -163,6 +166,12 @@ class PVMDNNModule(L.LightningModule):
         motor_weight: w_P of the training loss (the paper: 1). E_V sums 3072 pixels per step and E_P
             20 softmax units, so with w_P = 1 the vision error dominates every shared weight,
             including the P pathway's through the P_S → V_S lateral kernel.
+        loss_reduction: ``"sum"`` (the paper's Eq. (5)-(7), the default) or ``"mean"`` (the authors'
+            release: E_V averaged over pixels and steps, E_P over steps; :func:`~pvmdnn.network.reduce_errors`).
+            ``"mean"`` weighs E_P as ``motor_weight`` = H·W (3072) does under ``"sum"``, up to a constant
+            factor. Applies to the training and validation losses (and their logged E_V, E_P); ERS sums.
+        lateral_timing: ``"paper"`` (the default: P_S^t reads V_S^t, V_S^t reads P_S^{t-1}) or ``"previous"``
+            (both read the other slow layer at t-1, as the authors' release does); see :class:`~pvmdnn.network.PVMDNN`.
     """
 
     def __init__(
@@ -194,12 +203,23 @@ class PVMDNNModule(L.LightningModule):
         aid_pathways: str | dict[str, str] = "both",
         slow_state_penalty: float = 0.0,
         lr_scales: dict[str, float] | None = None,
+        loss_reduction: str = "sum",
+        lateral_timing: str = "paper",
     ) -> None:
         super().__init__()
+        if loss_reduction not in LOSS_REDUCTIONS:
+            raise ValueError(f"model.loss_reduction must be one of {list(LOSS_REDUCTIONS)}, got {loss_reduction!r}")
+        if lateral_timing not in PVMDNN.LATERAL_TIMINGS:
+            raise ValueError(
+                f"model.lateral_timing must be one of {list(PVMDNN.LATERAL_TIMINGS)}, got {lateral_timing!r}"
+            )
+        self.loss_reduction = loss_reduction
         if image_log_every_n_epochs < 1:
             raise ValueError(f"model.image_log_every_n_epochs must be >= 1, got {image_log_every_n_epochs}")
         self.save_hyperparameters(ignore=["optimizer", "lr_scheduler"])
-        self.network = PVMDNN(image_size, num_joints, softmax_units, num_sequences, visual, proprio, impl)
+        self.network = PVMDNN(
+            image_size, num_joints, softmax_units, num_sequences, visual, proprio, impl, lateral_timing
+        )
         codec = dict(codec or {})
         codec.setdefault("units", softmax_units)
         self.codec = SoftmaxCodec(**codec)
@@ -493,6 +513,8 @@ class PVMDNNModule(L.LightningModule):
                 pathway_swap=pathway_swap,
             )
         e_v, e_p = prediction_errors(rollout, target_v, target_m)
+        pixels = target_v.shape[2] * target_v.shape[3]
+        e_v, e_p = reduce_errors(e_v, e_p, target_v.shape[1], pixels, self.loss_reduction)
         return rollout, e_v.mean(), e_p.mean()
 
     def weighted_loss(self, e_v: Tensor, e_p: Tensor) -> Tensor:
@@ -549,6 +571,7 @@ class PVMDNNModule(L.LightningModule):
         self.log("val/E_P", e_p, batch_size=bs, sync_dist=True)
 
     def on_test_start(self) -> None:
+        self._unlabelled_logged = False
         self._recognition = None
         self._replay_train = None
         self._subspace = None
@@ -571,7 +594,9 @@ class PVMDNNModule(L.LightningModule):
     def test_step(self, batch: dict[str, Tensor], batch_idx: int) -> None:
         """Experiment 2: ERS (visual / proprioceptive PE) and sensory entrainment on test sequences.
 
-        Logs ``test/<condition>/{vision_mse, joint_rmse_deg, recognition_acc, gesture_type_acc}``,
+        Logs ``test/<condition>/{vision_mse, joint_rmse_deg, recognition_acc, gesture_type_acc}`` (the two
+        recognition scores only where every step carries its primitive's label; an unlabelled test file
+        gets one log line saying so),
         and, where every step carries its primitive's label, the yardsticks of :func:`replay_scores`
         as ``test/replay/...`` and ``test/primitive_mean/...``. Runs with gradients even under
         Lightning's inference mode (inputs are cloned out of it).
@@ -588,8 +613,15 @@ class PVMDNNModule(L.LightningModule):
                 self.test_steps,
                 subspace=self._subspace,
             )
-        if self._replay_train is not None and bool((batch["labels"] >= 0).all()):
+        labelled = bool((batch["labels"] >= 0).all())
+        if self._replay_train is not None and labelled:
             scores.update(replay_scores(self._replay_train, batch, self.test_steps))
+        if not labelled and not getattr(self, "_unlabelled_logged", False):
+            self._unlabelled_logged = True
+            rank_zero_info(
+                "trainer.test: the test sequences have no 'labels' (the primitive of every step), so recognition "
+                "is not scored; vision_mse and joint_rmse_deg only"
+            )
         bs = batch["vision"].shape[0]
         for condition, metrics in scores.items():
             for name, value in metrics.items():

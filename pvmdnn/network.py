@@ -20,8 +20,9 @@ Proprioceptive pathway, Eq. (3)-(4):
     y_i^t = softmax of u over each joint's group for P_O,  1.7159 tanh(2/3 u_i^t) otherwise
 
 Mind the time indices of the lateral coupling: V_S at t reads P_S at t-1, while P_S at t
-reads V_S at t (so the visual pathway is stepped first). The initial activations of the
-context layers are tanh(u^0) (the paper: "a typical hyperbolic tangent was used for ...
+reads V_S at t (so the visual pathway is stepped first). ``lateral_timing="previous"`` makes P_S
+read V_S at t-1 too, as the authors' TensorFlow release does (not the paper; off by default).
+The initial activations of the context layers are tanh(u^0) (the paper: "a typical hyperbolic tangent was used for ...
 the initial states").
 
 Layer keys: ``VF, VM, VS`` (visual, maps (C, H, W)) and ``PF, PM, PS`` (proprioceptive, (N,)).
@@ -273,9 +274,12 @@ class PVMDNN(nn.Module):
         proprio: Proprioceptive pathway sizes (Table 1 by default).
         impl: Which implementation of the equations runs rollouts: ``"reference"`` (one
             op per term, :meth:`step`) or ``"fast"`` (:mod:`pvmdnn.fast`, same weights).
+        lateral_timing: ``"paper"`` (Eq. (1), (3): V_S^t reads y_{P_S}^{t-1}, P_S^t reads v_{V_S}^t) or
+            ``"previous"`` (both read the other slow layer at t-1, the authors' release).
     """
 
     IMPLS = ("reference", "fast")
+    LATERAL_TIMINGS = ("paper", "previous")
 
     def __init__(
         self,
@@ -286,11 +290,15 @@ class PVMDNN(nn.Module):
         visual: VisualPathwayConfig | None = None,
         proprio: ProprioceptivePathwayConfig | None = None,
         impl: str = "fast",
+        lateral_timing: str = "paper",
     ) -> None:
         super().__init__()
         if impl not in self.IMPLS:
             raise ValueError(f"impl must be one of {self.IMPLS}, got {impl!r}")
+        if lateral_timing not in self.LATERAL_TIMINGS:
+            raise ValueError(f"lateral_timing must be one of {self.LATERAL_TIMINGS}, got {lateral_timing!r}")
         self.impl = impl
+        self.lateral_timing = lateral_timing
         if num_sequences < 1:
             raise ValueError(f"num_sequences must be >= 1, got {num_sequences}")
         self.visual = VisualPathway(image_size, visual or VisualPathwayConfig())
@@ -351,7 +359,8 @@ class PVMDNN(nn.Module):
         y_ps = state.v["PS"]  # (B, N_S) at t-1
         lat_v = F.conv_transpose2d(y_ps.view(-1, y_ps.shape[1], 1, 1), self.k_p2v)  # (B, C_S, H_S, W_S)
         u_v, v_v, vision_out = self.visual.step(state.u, state.v, vision_in, lat_v)
-        lat_p = F.conv2d(v_v["VS"], self.k_v2p).flatten(1)  # (B, N_S) from V_S at t
+        v_s = state.v["VS"] if self.lateral_timing == "previous" else v_v["VS"]  # V_S at t-1 or t
+        lat_p = F.conv2d(v_s, self.k_v2p).flatten(1)  # (B, N_S)
         u_p, y_p, motor_log = self.proprio.step(state.u, state.v, motor_in, lat_p)
         return State({**u_v, **u_p}, {**v_v, **y_p}), vision_out, motor_log
 
@@ -635,3 +644,27 @@ def prediction_errors(rollout: Rollout, vision_target: Tensor, motor_target: Ten
     e_v = (vision_target - rollout.vision).pow(2).flatten(1).sum(1)
     e_p = (torch.xlogy(motor_target, motor_target) - motor_target * rollout.motor_log).flatten(1).sum(1)
     return e_v, e_p
+
+
+LOSS_REDUCTIONS = ("sum", "mean")
+
+
+def reduce_errors(e_v: Tensor, e_p: Tensor, steps: int, pixels: int, reduction: str = "sum") -> tuple[Tensor, Tensor]:
+    """E_V, E_P of :func:`prediction_errors` as the paper sums them or as the authors' release averages them.
+
+    ``"sum"`` (Eq. (6)-(7)) returns them unchanged. ``"mean"`` (the release's ``reduce_mean``) divides E_V
+    by T·H·W (the mean squared error per pixel and step) and E_P by T (the KL summed over the joints'
+    softmax units, averaged over steps). Against ``"sum"`` that is E/(T·H·W) with E = E_V + (H·W)·E_P:
+    the same balance as ``motor_weight`` = H·W (3072 at 48×64) under ``"sum"``, up to a constant factor.
+
+    Args:
+        e_v, e_p: Per-sequence errors (B,).
+        steps: T, the number of predicted steps summed over.
+        pixels: H·W.
+        reduction: ``"sum"`` or ``"mean"``.
+    """
+    if reduction == "sum":
+        return e_v, e_p
+    if reduction == "mean":
+        return e_v / (steps * pixels), e_p / steps
+    raise ValueError(f"loss reduction must be one of {LOSS_REDUCTIONS}, got {reduction!r}")

@@ -475,6 +475,7 @@ def simulate_training(cfg: PrimitiveConfig) -> dict[str, np.ndarray]:
     return {
         "vision": np.stack([r["vision"] for r in runs]),
         "motor": cfg.codec.encode(joints),
+        "codec": cfg.codec.as_array(),  # read back without fitting
         "joints": joints,
         "demo_joints": np.stack([r["demo_joints"] for r in runs]),
         "targets": np.stack([primitive_targets(p, cfg) for p in prims]).astype(np.float32),
@@ -524,6 +525,7 @@ def simulate_test(cfg: PrimitiveConfig) -> dict[str, np.ndarray]:
     return {
         "vision": np.stack(out["vision"]),
         "motor": cfg.codec.encode(noisy),
+        "codec": cfg.codec.as_array(),
         "joints": noisy,
         "joints_clean": clean,
         "demo_joints": np.stack(out["demo_joints"]),
