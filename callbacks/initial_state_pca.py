@@ -13,13 +13,15 @@ from callbacks._common import check_period, due, figure_writers
 def initial_state_pca(states: np.ndarray, gestures: list[str]) -> dict:
     """PCA (2 components) of (N, F) initial states; silhouette of the gesture types in PC space.
 
-    Returns ``points`` (N, 2), ``explained_variance`` (2,) ratios and ``silhouette`` (NaN when it is
-    undefined: fewer than 2 types, or a type per point).
+    Returns ``points`` (N, 2), ``explained_variance`` (2,) ratios (0 when all states are equal) and
+    ``silhouette`` (NaN when it is undefined: fewer than 2 types, or a type per point).
     """
     from sklearn.decomposition import PCA
     from sklearn.metrics import silhouette_score
 
     n = states.shape[0]
+    if not float(states.var(0).sum()) > 0:  # every state alike (e.g. the neutral u^0 before training)
+        return {"points": np.zeros((n, 2)), "explained_variance": np.zeros(2), "silhouette": float("nan")}
     k = min(2, n, states.shape[1])
     pca = PCA(n_components=k)
     points = pca.fit_transform(states)

@@ -1,0 +1,110 @@
+"""Experiment 1 and Experiment 2 of a trained model over several ERS test files (draws), with spreads.
+
+``python scripts/ers_draws.py --config RUN/config.yaml --ckpt_path RUN/checkpoints/last.ckpt
+--tests ers/ers_seed1.npz ers/ers_seed2.npz ers/ers_seed3.npz --window 20 --iterations 10 --steps 160``
+
+Prints, for each file and as mean ± standard deviation over the files, ``vision_mse`` and
+``joint_rmse_deg`` (and recognition where the files have ``labels``) of ERS on vision, ERS on the joints
+and the two entrainment baselines, beside the yardsticks ``primitive_mean`` and ``replay`` (see
+:func:`pvmdnn.evaluation.replay_scores`), and Experiment 1 on the training sequences. ``--layers`` takes
+the ``ers.layers`` mapping as YAML/JSON (e.g. ``'{vision: [VF, VM, VS, PS], motor: [PF, PM, PS, VS]}'``).
+Other ``--key value`` arguments go to the CLI (e.g. ``--data.init_args.codec_width``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import yaml
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import torch  # noqa: E402
+
+from datamodules.sequence_datamodule import SequenceDataset  # noqa: E402
+from pvmdnn.checkpointing import load_weights  # noqa: E402
+from pvmdnn.cli import PVMDNNCLI  # noqa: E402
+from pvmdnn.ers import ERSConfig  # noqa: E402
+from pvmdnn.evaluation import (  # noqa: E402
+    experiment2_scores,
+    generation_scores,
+    recognition_targets,
+    replay_scores,
+)
+
+
+def parse(argv: list[str] | None) -> tuple[argparse.Namespace, list[str]]:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--tests", nargs="+", required=True, help="ERS test .npz files (one draw each)")
+    p.add_argument("--window", type=int, default=30)
+    p.add_argument("--iterations", type=int, default=50)
+    p.add_argument("--lr", type=float, default=0.1)
+    p.add_argument("--steps", type=int, default=None, help="ERS steps per sequence (default: all)")
+    p.add_argument("--layers", type=yaml.safe_load, default=None, help="ers.layers (YAML)")
+    p.add_argument("--out", default=None, help="write the scores as JSON here")
+    return p.parse_known_args(argv)
+
+
+def spread(values: list[float]) -> tuple[float, float]:
+    """(mean, sample standard deviation) of finite values (std 0 for one value)."""
+    v = [x for x in values if math.isfinite(x)]
+    if not v:
+        return math.nan, math.nan
+    m = sum(v) / len(v)
+    s = math.sqrt(sum((x - m) ** 2 for x in v) / (len(v) - 1)) if len(v) > 1 else 0.0
+    return m, s
+
+
+def main(argv: list[str] | None = None) -> dict:
+    opts, rest = parse(argv)
+    cli = PVMDNNCLI(args=rest + ["--test_after_fit", "false"], save_config_callback=None)
+    if cli.config.get("ckpt_path") is None:
+        raise SystemExit("scripts/ers_draws.py needs --ckpt_path")
+    load_weights(cli.model, cli.config["ckpt_path"])
+    model, dm = cli.model.eval(), cli.datamodule
+    net, codec = model.network, dm.codec  # the data's codec (fitted where the file has none)
+    extra = {"layers": {k: tuple(v) for k, v in opts.layers.items()}} if opts.layers else {}
+    config = ERSConfig(window=opts.window, iterations=opts.iterations, lr=opts.lr, **extra)
+    train = dm.training_batch()
+    exp1, _ = generation_scores(net, codec, train)
+    targets = recognition_targets(net, train, dm.sequence_info["gesture"])
+    per_file: dict[str, dict] = {}
+    for path in opts.tests:
+        data = dm._load_like_train(path)
+        batch = SequenceDataset(data, codec).as_batch()
+        start = time.perf_counter()
+        scores, _ = experiment2_scores(net, codec, batch, config, targets, steps=opts.steps)
+        if bool((batch["labels"] >= 0).all()):
+            scores.update(replay_scores({k: train[k] for k in ("vision", "joints")}, batch, opts.steps))
+        per_file[path] = scores
+        print(f"{path} ({time.perf_counter() - start:.0f} s)")
+        for c, m in scores.items():
+            print(f"  {c:<16}" + "  ".join(f"{k} {v:.4f}" for k, v in m.items()))
+    summary: dict[str, dict] = {}
+    for c in next(iter(per_file.values())):
+        keys = per_file[opts.tests[0]][c]
+        summary[c] = {k: spread([per_file[p][c][k] for p in opts.tests]) for k in keys}
+    print(
+        f"Experiment 1: vision_mse {exp1['vision_mse']:.4f} (mean frame {exp1['mean_frame_mse']:.4f}), "
+        f"joint_rmse_deg {exp1['joint_rmse_deg']:.2f}"
+    )
+    print(
+        f"over {len(opts.tests)} draws, W={config.window}, {config.iterations} iterations, lr {config.lr}, "
+        f"steps {opts.steps}, layers {config.layers}:"
+    )
+    for c, m in summary.items():
+        print(f"  {c:<16}" + "  ".join(f"{k} {mu:.4f} ± {sd:.4f}" for k, (mu, sd) in m.items()))
+    out = {"experiment1": exp1, "per_file": per_file, "summary": summary, "argv": argv or sys.argv[1:]}
+    if opts.out:
+        Path(opts.out).write_text(json.dumps(out, indent=2, default=str))
+    return out
+
+
+if __name__ == "__main__":
+    torch.set_num_threads(1)
+    main()
