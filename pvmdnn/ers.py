@@ -121,7 +121,9 @@ class ERSConfig:
         vision_weight: w_V used when vision is minimised, >= 0.
         motor_weight: w_P used when proprioception is minimised, >= 0.
         keep_moments: Keep Adam's moments (and step count) across time steps, carrying them
-            over when the window slides; ``False`` starts a fresh Adam at every time step.
+            over when the window slides; ``False`` starts a fresh Adam at every time step. The
+            authors' release builds one Adam for the whole run, i.e. ``True``
+            (docs/paper_differences.md).
         betas: Adam's (β1, β2).
         window_start_activation: ``"context"`` or ``"tanh"``: activations of a window start
             s > 0 (see the module docstring); s = 0 always uses tanh(U_0).

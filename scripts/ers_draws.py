@@ -31,6 +31,7 @@ from pvmdnn.checkpointing import load_weights  # noqa: E402
 from pvmdnn.cli import PVMDNNCLI  # noqa: E402
 from pvmdnn.ers import ERSConfig  # noqa: E402
 from pvmdnn.evaluation import (  # noqa: E402
+    _condition_scores,
     experiment2_scores,
     generation_scores,
     recognition_targets,
@@ -73,16 +74,28 @@ def main(argv: list[str] | None = None) -> dict:
     train = dm.training_batch()
     exp1, _ = generation_scores(net, codec, train)
     targets = recognition_targets(net, train, dm.sequence_info["gesture"])
+    # every file's sequences in one batch (ERS treats batch elements independently; one batch is far
+    # cheaper than one run per file), then scored file by file
+    batches = [SequenceDataset(dm._load_like_train(path), codec).as_batch() for path in opts.tests]
+    lengths = {b["vision"].shape[1] for b in batches}
+    if len(lengths) > 1:
+        raise SystemExit(f"--tests: the files have sequences of different lengths {sorted(lengths)}")
+    batch = {k: torch.cat([b[k] for b in batches]) for k in batches[0]}
+    start = time.perf_counter()
+    _, results = experiment2_scores(net, codec, batch, config, targets, steps=opts.steps)
+    print(f"{len(opts.tests)} files, {batch['vision'].shape[0]} sequences: {time.perf_counter() - start:.0f} s")
     per_file: dict[str, dict] = {}
-    for path in opts.tests:
-        data = dm._load_like_train(path)
-        batch = SequenceDataset(data, codec).as_batch()
-        start = time.perf_counter()
-        scores, _ = experiment2_scores(net, codec, batch, config, targets, steps=opts.steps)
-        if bool((batch["labels"] >= 0).all()):
-            scores.update(replay_scores({k: train[k] for k in ("vision", "joints")}, batch, opts.steps))
+    first = 0
+    for path, one in zip(opts.tests, batches, strict=True):
+        part = slice(first, first + one["vision"].shape[0])
+        first = part.stop
+        scores = {
+            c: _condition_scores(r.select(part), one, codec, targets.get(c), config.window) for c, r in results.items()
+        }
+        if bool((one["labels"] >= 0).all()):
+            scores.update(replay_scores({k: train[k] for k in ("vision", "joints")}, one, opts.steps))
         per_file[path] = scores
-        print(f"{path} ({time.perf_counter() - start:.0f} s)")
+        print(path)
         for c, m in scores.items():
             print(f"  {c:<16}" + "  ".join(f"{k} {v:.4f}" for k, v in m.items()))
     summary: dict[str, dict] = {}
