@@ -6,7 +6,8 @@
 Prints, for each file and as mean ± standard deviation over the files, ``vision_mse`` and
 ``joint_rmse_deg`` (and recognition where the files have ``labels``) of ERS on vision, ERS on the joints
 and the two entrainment baselines, beside the yardsticks ``primitive_mean`` and ``replay`` (see
-:func:`pvmdnn.evaluation.replay_scores`), and Experiment 1 on the training sequences. ``--layers`` takes
+:func:`pvmdnn.evaluation.replay_scores`; labelled files only) and ``own_mean_frame`` (the scored frames'
+own mean frame at every step), and Experiment 1 on the training sequences. ``--layers`` takes
 the ``ers.layers`` mapping as YAML/JSON (e.g. ``'{vision: [VF, VM, VS, PS], motor: [PF, PM, PS, VS]}'``).
 Other ``--key value`` arguments go to the CLI (e.g. ``--data.init_args.codec_width``).
 """
@@ -85,6 +86,7 @@ def main(argv: list[str] | None = None) -> dict:
     _, results = experiment2_scores(net, codec, batch, config, targets, steps=opts.steps)
     print(f"{len(opts.tests)} files, {batch['vision'].shape[0]} sequences: {time.perf_counter() - start:.0f} s")
     per_file: dict[str, dict] = {}
+    labelled = [p for p, b in zip(opts.tests, batches, strict=True) if bool((b["labels"] >= 0).all())]
     first = 0
     for path, one in zip(opts.tests, batches, strict=True):
         part = slice(first, first + one["vision"].shape[0])
@@ -94,14 +96,18 @@ def main(argv: list[str] | None = None) -> dict:
         }
         if bool((one["labels"] >= 0).all()):
             scores.update(replay_scores({k: train[k] for k in ("vision", "joints")}, one, opts.steps))
+        n = min(opts.steps or one["vision"].shape[1] - 1, one["vision"].shape[1] - 1)
+        seen = one["vision"][:, 1 : n + 1]  # a yardstick told the scored frames' own mean frame
+        scores["own_mean_frame"] = {"vision_mse": float((seen - seen.mean(1, keepdim=True)).pow(2).mean())}
         per_file[path] = scores
         print(path)
         for c, m in scores.items():
             print(f"  {c:<16}" + "  ".join(f"{k} {v:.4f}" for k, v in m.items()))
     summary: dict[str, dict] = {}
-    for c in next(iter(per_file.values())):
-        keys = per_file[opts.tests[0]][c]
-        summary[c] = {k: spread([per_file[p][c][k] for p in opts.tests]) for k in keys}
+    pooled = labelled or opts.tests  # the summary pools the labelled draws (an --apart file is listed alone)
+    for c in per_file[pooled[0]]:
+        keys = per_file[pooled[0]][c]
+        summary[c] = {k: spread([per_file[p][c][k] for p in pooled]) for k in keys}
     print(
         f"Experiment 1: vision_mse {exp1['vision_mse']:.4f} (mean frame {exp1['mean_frame_mse']:.4f}), "
         f"joint_rmse_deg {exp1['joint_rmse_deg']:.2f}"
