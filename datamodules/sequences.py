@@ -197,7 +197,7 @@ def load_sequences(
 def save_sequences(
     path: str | os.PathLike,
     sidecar: dict[str, Any] | None = None,
-    codec: SoftmaxCodec | None = None,
+    codec: SoftmaxCodec | np.ndarray | None = None,
     **arrays: np.ndarray,
 ) -> Path:
     """Write arrays as `.npz` atomically (temporary file in the same folder, then rename).
@@ -207,8 +207,8 @@ def save_sequences(
     killed writer leaves either the old file or none, never a half file.
     """
     path = Path(path)
-    if codec is not None:
-        arrays["codec"] = codec.as_array()
+    if codec is not None:  # a SoftmaxCodec, or its (4,) array
+        arrays["codec"] = codec.as_array() if isinstance(codec, SoftmaxCodec) else np.asarray(codec, np.float64)
     with atomic_open(path, "wb") as f:
         np.savez(f, **arrays)
     if sidecar is not None:
