@@ -113,7 +113,7 @@ def main(argv: list[str] | None = None) -> dict:
         f"joint_rmse_deg {exp1['joint_rmse_deg']:.2f}"
     )
     print(
-        f"over {len(opts.tests)} draws, W={config.window}, {config.iterations} iterations, lr {config.lr}, "
+        f"over {len(pooled)} draws, W={config.window}, {config.iterations} iterations, lr {config.lr}, "
         f"steps {opts.steps}, layers {config.layers}:"
     )
     for c, m in summary.items():
