@@ -114,11 +114,13 @@ class PrimitivesDataModule(SequenceDataModule):
         num_workers: int = 0,
         isolate_renderer: bool = True,
     ) -> None:
+        # the simulator's codec is known: pass its width, so the codes are never fitted
+        width = codec_width if codec_width is not None else (codec_high - codec_low) / (softmax_units - 1)
         super().__init__(
             batch_size=batch_size,
             codec_low=codec_low,
             codec_high=codec_high,
-            codec_width=codec_width,
+            codec_width=width,
             num_workers=num_workers,
         )
         self.config = PrimitiveConfig(
