@@ -655,7 +655,9 @@ def simulate_draw(cfg: PrimitiveConfig, seed: int) -> dict[str, np.ndarray]:
 
 def concatenate_draws(draws: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
     """Several draws of :func:`simulate_draw` as one file's arrays (``idxd`` renumbered 0..N-1)."""
-    out = {k: np.concatenate([d[k] for d in draws]) for k in draws[0]}
+    per_file = ("codec",)  # one value for the whole file, not one per sequence
+    out = {k: np.concatenate([d[k] for d in draws]) for k in draws[0] if k not in per_file}
+    out |= {k: draws[0][k] for k in per_file if k in draws[0]}
     out["idxd"] = np.arange(out["vision"].shape[0], dtype=np.int64)
     return out
 
