@@ -16,7 +16,8 @@ from pvmdnn.codec import SoftmaxCodec
 
 class SequenceDataset(Dataset):
     """One item per sequence: ``vision`` (L, H, W), ``motor`` (L, D, S), ``joints`` (L, D),
-    ``idxd`` (), ``labels`` (L,) (-1 where unknown)."""
+    ``idxd`` (), ``labels`` (L,) (-1 where unknown), ``index`` () (the item's position in the dataset, by which
+    ``trainer.test`` under DDP tells the distributed sampler's padding repeats apart)."""
 
     def __init__(self, data: SequenceData, codec: SoftmaxCodec) -> None:
         self.data = data
@@ -39,6 +40,7 @@ class SequenceDataset(Dataset):
             "joints": self.joints,
             "idxd": self.idxd,
             "labels": self.labels,
+            "index": torch.arange(len(self)),
         }
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:

@@ -21,6 +21,7 @@ from pvmdnn.recognition import (
     build_reference,
     gesture_accuracy,
     nearest_labels,
+    scored_mask,
     segment_accuracy,
     segment_index,
     segment_offsets,
@@ -349,9 +350,9 @@ def training_frame_of(labels: Tensor) -> Tensor:
     return segment_offsets(labels) + (segment_index(labels) > 0).long()
 
 
-def replay_scores(
+def replay_sums(
     train: dict[str, Tensor], test: dict[str, Tensor], steps: int | None = None
-) -> dict[str, dict[str, float]]:
+) -> dict[str, dict[str, Tensor]]:
     """Two predictors that are *told* the true primitive of every test step: yardsticks, not models.
 
     * ``replay``: the recorded training sequence of the step's primitive, played from the
@@ -375,7 +376,8 @@ def replay_scores(
         steps: Score the first ``steps`` predicted frames only, as Experiment 2 with ``steps``.
 
     Returns:
-        ``{"replay": {...}, "primitive_mean": {...}}``, each with ``vision_mse`` and ``joint_rmse_deg``.
+        ``{"replay": {...}, "primitive_mean": {...}}``, each the per-sequence sums ``vision_se``, ``vision_n``,
+        ``joint_se``, ``joint_n`` of :func:`condition_sums` ((B,) float64; :func:`replay_scores` reduces them).
 
     Raises:
         ValueError: If a label is missing (< 0) or does not index a training sequence.
@@ -397,11 +399,23 @@ def replay_scores(
     n = L - 1 if steps is None else min(int(steps), L - 1)
     out = {}
     for name, (v, j) in predictors.items():  # (B, L, H, W), (B, L, D)
+        err_v = (v[:, 1 : n + 1].double() - test["vision"][:, 1 : n + 1].double()).pow(2).flatten(1)  # (B, n·H·W)
+        err_j = (j[:, 1 : n + 1].double() - test["joints"][:, 1 : n + 1].double()).pow(2).flatten(1)  # (B, n·D)
         out[name] = {
-            "vision_mse": vision_mse(v[:, 1 : n + 1], test["vision"][:, 1 : n + 1]),
-            "joint_rmse_deg": float((j[:, 1 : n + 1] - test["joints"][:, 1 : n + 1]).pow(2).mean().sqrt()),
+            "vision_se": err_v.sum(1),
+            "vision_n": err_v.new_full((err_v.shape[0],), float(err_v.shape[1])),
+            "joint_se": err_j.sum(1),
+            "joint_n": err_j.new_full((err_j.shape[0],), float(err_j.shape[1])),
         }
     return out
+
+
+def replay_scores(
+    train: dict[str, Tensor], test: dict[str, Tensor], steps: int | None = None
+) -> dict[str, dict[str, float]]:
+    """The yardsticks of :func:`replay_sums` as scores: ``{"replay": {...}, "primitive_mean": {...}}``, each
+    with ``vision_mse`` and ``joint_rmse_deg`` pooled over the test sequences (see :func:`replay_sums`)."""
+    return {name: scores_from_sums(sums) for name, sums in replay_sums(train, test, steps).items()}
 
 
 def state_distances(
@@ -556,17 +570,152 @@ def segment_start_scores(
     return out
 
 
-def _condition_scores(
+def condition_sums(
     result: ERSResult, batch: dict[str, Tensor], codec: SoftmaxCodec, target: RecognitionTarget | None, skip: int
-) -> dict[str, float]:
+) -> dict[str, Tensor]:
+    """Per-sequence sums that a condition's scores are ratios of, so that scores pool over batches and processes.
+
+    Each metric of :func:`experiment2_scores` pools over every scored frame of every sequence, so the
+    scores of a set of sequences follow from these sums added over its sequences
+    (:func:`scores_from_sums`), whatever batches or processes the sequences were split into.
+
+    Args:
+        result: ERS or entrainment result of the batch (recording ``target``'s layers).
+        batch: ``vision`` (B, L, H, W), ``joints`` (B, L, D), ``labels`` (B, L).
+        codec: Decodes predicted softmax codes to degrees.
+        target: Recognition reference; ``None`` leaves recognition unscored (NaN).
+        skip: Steps left out at the start of every segment in recognition (the window W).
+
+    Returns:
+        key -> (B,) float64: ``vision_se`` (Σ over the scored frames and pixels of (v̄ - v)^2) and
+        ``vision_n`` (their number), ``joint_se`` (Σ over frames and joints of the squared angle error,
+        deg^2) and ``joint_n``, ``recognition_hits`` / ``recognition_n`` and ``gesture_hits`` /
+        ``gesture_n`` (correctly labelled and scored steps; NaN for a sequence with an unlabelled step,
+        or without ``target``).
+    """
     steps = result.vision.shape[1]
     length = batch["vision"].shape[1]
     n = min(steps, length - 1)  # entry t predicts frame t+1
-    return {
-        "vision_mse": vision_mse(result.vision[:, :n], batch["vision"][:, 1 : n + 1]),
-        "joint_rmse_deg": joint_rmse_deg(codec, result.motor[:, :n], batch["joints"][:, 1 : n + 1]),
-        **recognition_scores(result, batch["labels"], target, skip),
+    b = result.vision.shape[0]
+    err_v = (result.vision[:, :n].detach().double() - batch["vision"][:, 1 : n + 1].double()).pow(2)  # (B, n, H, W)
+    angles = codec.decode(result.motor[:, :n].detach()).double()  # (B, n, D)
+    err_j = (angles - batch["joints"][:, 1 : n + 1].double()).pow(2)
+    sums = {
+        "vision_se": err_v.flatten(1).sum(1),
+        "vision_n": err_v.new_full((b,), float(err_v[0].numel())),
+        "joint_se": err_j.flatten(1).sum(1),
+        "joint_n": err_j.new_full((b,), float(err_j[0].numel())),
     }
+    labels = batch["labels"][:, :steps]  # (B, T')
+    nan = err_v.new_full((b,), math.nan)
+    if target is None:
+        return sums | {k: nan for k in ("recognition_hits", "recognition_n", "gesture_hits", "gesture_n")}
+    pred = nearest_labels(target.reference, result.activations)  # (B, T')
+    scored = scored_mask(labels, skip).view(labels.shape)  # (B, T')
+    lookup = torch.as_tensor(target.gesture_of, dtype=torch.long, device=labels.device)
+    labelled = (labels >= 0).all(1)  # (B,)
+    same_gesture = lookup[pred] == lookup[labels.clamp_min(0)]
+    count = scored.sum(1).double()
+    for name, hits in (("recognition", (pred == labels) & scored), ("gesture", same_gesture & scored)):
+        sums[f"{name}_hits"] = torch.where(labelled, hits.sum(1).double(), nan)
+        sums[f"{name}_n"] = torch.where(labelled, count, nan)
+    return sums
+
+
+def scores_from_sums(sums: dict[str, Tensor | float]) -> dict[str, float]:
+    """Scores from the sums of :func:`condition_sums` (or :func:`replay_sums`), each already added over sequences.
+
+    ``vision_mse`` = Σ vision_se / Σ vision_n, ``joint_rmse_deg`` = sqrt(Σ joint_se / Σ joint_n),
+    ``recognition_acc`` = Σ recognition_hits / Σ recognition_n, ``gesture_type_acc`` likewise; NaN where
+    nothing is scored. Only the metrics whose sums are given are returned.
+    """
+    total = {k: float(v.sum()) if isinstance(v, Tensor) else float(v) for k, v in sums.items()}
+
+    def ratio(num: str, den: str) -> float:
+        return total[num] / total[den] if total[den] > 0 else math.nan  # NaN sums stay NaN
+
+    out = {}
+    if "vision_se" in total:
+        out["vision_mse"] = ratio("vision_se", "vision_n")
+    if "joint_se" in total:
+        out["joint_rmse_deg"] = math.sqrt(ratio("joint_se", "joint_n"))
+    if "recognition_hits" in total:
+        out["recognition_acc"] = ratio("recognition_hits", "recognition_n")
+    if "gesture_hits" in total:
+        out["gesture_type_acc"] = ratio("gesture_hits", "gesture_n")
+    return out
+
+
+def _condition_scores(
+    result: ERSResult, batch: dict[str, Tensor], codec: SoftmaxCodec, target: RecognitionTarget | None, skip: int
+) -> dict[str, float]:
+    return scores_from_sums(condition_sums(result, batch, codec, target, skip))
+
+
+def experiment2_sums(
+    network: PVMDNN,
+    codec: SoftmaxCodec,
+    batch: dict[str, Tensor],
+    config: ERSConfig,
+    target: RecognitionTarget | dict[str, RecognitionTarget] | None,
+    conditions: Sequence[str] = tuple(CONDITIONS),
+    steps: int | None = None,
+    progress=None,
+    record: Sequence[str] = (),
+    subspace: StateSubspace | None = None,
+) -> tuple[dict[str, dict[str, Tensor]], dict[str, ERSResult]]:
+    """Experiment 2 on test sequences, as per-sequence sums (:func:`condition_sums`) instead of scores.
+
+    What :func:`experiment2_scores` reduces; ``trainer.test`` adds the sums over batches and processes.
+
+    Args:
+        network: The trained network (weights are left untouched).
+        codec: Decodes predicted softmax codes to degrees.
+        batch: ``vision`` (B, L, H, W), ``motor`` (B, L, D, S), ``joints`` (B, L, D), ``labels`` (B, L).
+        config: ERS settings (W, iterations, lr, ...).
+        target: Recognition reference, or one per condition (:func:`recognition_targets`); ``None``
+            skips recognition (NaN scores).
+        conditions: A subset of :data:`CONDITIONS`.
+        steps: ERS time steps per sequence (default: all but the last frame).
+        progress: Passed to :meth:`ErrorRegression.run`.
+        record: Layers to record besides the recognition layers (e.g. ``("PF",)`` for Fig. 4).
+        subspace: The training primitives' state subspace, needed when ``config.subspace`` is set
+            (:func:`ers_subspace`).
+
+    Returns:
+        (condition -> sum -> (B,) tensor, condition -> :class:`ERSResult`).
+    """
+    unknown = [c for c in conditions if c not in CONDITIONS]
+    if unknown:
+        raise ValueError(f"unknown ERS test conditions {unknown}; expected some of {tuple(CONDITIONS)}")
+    vision, motor = batch["vision"], batch["motor"]
+    length = vision.shape[1]
+    steps = length - 1 if steps is None else min(int(steps), length - 1)
+    targets = target if isinstance(target, dict) else {c: target for c in conditions}
+    needed = {k for c in conditions if targets.get(c) is not None for k in targets[c].reference.layers}
+    base = tuple(k for k in LAYERS if k in needed) or SLOW_LAYERS
+    record = base + tuple(k for k in record if k not in base)
+    results: dict[str, ERSResult] = {}
+    ers_conditions = [c for c in conditions if CONDITIONS[c][0] == "ers"]
+    if ers_conditions:  # all ERS conditions in one batch, one forward over all of them
+        b = vision.shape[0]
+        modality = [CONDITIONS[c][1] for c in ers_conditions for _ in range(b)]
+        k = len(ers_conditions)
+        res = ErrorRegression(network, config, subspace).run(
+            vision.repeat(k, 1, 1, 1),
+            motor.repeat(k, 1, 1, 1),
+            steps=steps,
+            modality=modality,
+            record=record,
+            progress=progress,
+        )
+        for i, c in enumerate(ers_conditions):
+            results[c] = res.select(slice(i * b, (i + 1) * b))
+    for c in conditions:
+        if CONDITIONS[c][0] == "entrain":
+            results[c] = entrain(network, vision, motor, CONDITIONS[c][1], record=record, steps=steps)
+    sums = {c: condition_sums(results[c], batch, codec, targets.get(c), config.window) for c in conditions}
+    return sums, results
 
 
 def experiment2_scores(
@@ -598,36 +747,10 @@ def experiment2_scores(
             (:func:`ers_subspace`).
 
     Returns:
-        (condition -> metric -> value, condition -> :class:`ERSResult`).
+        (condition -> metric -> value, condition -> :class:`ERSResult`); the metrics pool over every
+        scored frame (step) of the batch's sequences (:func:`scores_from_sums`).
     """
-    unknown = [c for c in conditions if c not in CONDITIONS]
-    if unknown:
-        raise ValueError(f"unknown ERS test conditions {unknown}; expected some of {tuple(CONDITIONS)}")
-    vision, motor = batch["vision"], batch["motor"]
-    length = vision.shape[1]
-    steps = length - 1 if steps is None else min(int(steps), length - 1)
-    targets = target if isinstance(target, dict) else {c: target for c in conditions}
-    needed = {k for c in conditions if targets.get(c) is not None for k in targets[c].reference.layers}
-    base = tuple(k for k in LAYERS if k in needed) or SLOW_LAYERS
-    record = base + tuple(k for k in record if k not in base)
-    results: dict[str, ERSResult] = {}
-    ers_conditions = [c for c in conditions if CONDITIONS[c][0] == "ers"]
-    if ers_conditions:  # all ERS conditions in one batch, one forward over all of them
-        b = vision.shape[0]
-        modality = [CONDITIONS[c][1] for c in ers_conditions for _ in range(b)]
-        k = len(ers_conditions)
-        res = ErrorRegression(network, config, subspace).run(
-            vision.repeat(k, 1, 1, 1),
-            motor.repeat(k, 1, 1, 1),
-            steps=steps,
-            modality=modality,
-            record=record,
-            progress=progress,
-        )
-        for i, c in enumerate(ers_conditions):
-            results[c] = res.select(slice(i * b, (i + 1) * b))
-    for c in conditions:
-        if CONDITIONS[c][0] == "entrain":
-            results[c] = entrain(network, vision, motor, CONDITIONS[c][1], record=record, steps=steps)
-    scores = {c: _condition_scores(results[c], batch, codec, targets.get(c), config.window) for c in conditions}
-    return scores, results
+    sums, results = experiment2_sums(
+        network, codec, batch, config, target, conditions, steps, progress, record, subspace
+    )
+    return {c: scores_from_sums(s) for c, s in sums.items()}, results

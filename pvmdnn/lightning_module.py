@@ -19,10 +19,11 @@ from pvmdnn.evaluation import (
     CONDITIONS,
     RecognitionTarget,
     ers_subspace,
-    experiment2_scores,
+    experiment2_sums,
     outside_inference_mode,
     recognition_targets,
-    replay_scores,
+    replay_sums,
+    scores_from_sums,
 )
 from pvmdnn.network import (
     FAST_LAYERS,
@@ -289,6 +290,7 @@ class PVMDNNModule(L.LightningModule):
         self.recognition_layers = layers
         self._recognition: dict[str, RecognitionTarget] | None = None
         self._subspace: StateSubspace | None = None  # for ers.subspace, from the training sequences at test start
+        self._test_rows: list[tuple[int, dict[str, dict[str, float]]]] = []  # per test sequence, this process's
 
     # ------------------------------------------------------------------ closed-loop pass
     @staticmethod
@@ -552,6 +554,7 @@ class PVMDNNModule(L.LightningModule):
         self._recognition = None
         self._replay_train = None
         self._subspace = None
+        self._test_rows = []
         dm = getattr(self.trainer, "datamodule", None)
         if dm is None or not hasattr(dm, "training_batch"):
             if self.ers_config.needs_training_sequences:
@@ -571,14 +574,13 @@ class PVMDNNModule(L.LightningModule):
     def test_step(self, batch: dict[str, Tensor], batch_idx: int) -> None:
         """Experiment 2: ERS (visual / proprioceptive PE) and sensory entrainment on test sequences.
 
-        Logs ``test/<condition>/{vision_mse, joint_rmse_deg, recognition_acc, gesture_type_acc}``,
-        and, where every step carries its primitive's label, the yardsticks of :func:`replay_scores`
-        as ``test/replay/...`` and ``test/primitive_mean/...``. Runs with gradients even under
-        Lightning's inference mode (inputs are cloned out of it).
+        Keeps the per-sequence sums of the scores (:func:`~pvmdnn.evaluation.condition_sums`) of the
+        batch's sequences; :meth:`on_test_epoch_end` pools them over every batch and process. Runs with
+        gradients even under Lightning's inference mode (inputs are cloned out of it).
         """
         batch = outside_inference_mode(batch)
         with torch.inference_mode(False):
-            scores, _ = experiment2_scores(
+            sums, _ = experiment2_sums(
                 self.network,
                 self.codec,
                 batch,
@@ -588,12 +590,55 @@ class PVMDNNModule(L.LightningModule):
                 self.test_steps,
                 subspace=self._subspace,
             )
-        if self._replay_train is not None and bool((batch["labels"] >= 0).all()):
-            scores.update(replay_scores(self._replay_train, batch, self.test_steps))
         bs = batch["vision"].shape[0]
-        for condition, metrics in scores.items():
-            for name, value in metrics.items():
-                self.log(f"test/{condition}/{name}", value, batch_size=bs, sync_dist=True)
+        if "index" in batch:
+            index = [int(i) for i in batch["index"]]
+        elif self.trainer.world_size > 1:
+            raise ValueError(
+                "trainer.test under DDP needs each test sequence's dataset position in batch['index'] "
+                "(datamodules.SequenceDataset gives it) to leave out the distributed sampler's padding repeats"
+            )
+        else:
+            index = list(range(len(self._test_rows), len(self._test_rows) + bs))
+        rows = [{c: {k: float(v[b]) for k, v in part.items()} for c, part in sums.items()} for b in range(bs)]
+        labelled = (batch["labels"] >= 0).all(1)  # (B,): the yardsticks need every step's primitive
+        if self._replay_train is not None and bool(labelled.any()):
+            keep = labelled.nonzero().squeeze(1)  # (B',)
+            replay = replay_sums(self._replay_train, {k: v[keep] for k, v in batch.items()}, self.test_steps)
+            for j, b in enumerate(keep.tolist()):
+                rows[b] |= {name: {k: float(v[j]) for k, v in part.items()} for name, part in replay.items()}
+        self._test_rows += list(zip(index, rows))
+
+    def on_test_epoch_end(self) -> None:
+        """Logs ``test/<condition>/{vision_mse, joint_rmse_deg, recognition_acc, gesture_type_acc}``, and,
+        where every step of a test sequence carries its primitive's label, the yardsticks of
+        :func:`~pvmdnn.evaluation.replay_sums` (over those sequences only) as ``test/replay/...`` and
+        ``test/primitive_mean/...``.
+
+        The scores pool over every test sequence once (:func:`~pvmdnn.evaluation.scores_from_sums`), whatever
+        batches and processes the sequences were split into: under DDP every process gathers every
+        process's per-sequence sums and drops the repeats with which the distributed sampler pads the
+        last shard, so the scores equal those of one process.
+        """
+        rows = self._test_rows
+        if self.trainer.world_size > 1 and torch.distributed.is_available() and torch.distributed.is_initialized():
+            gathered: list[list] = [None] * torch.distributed.get_world_size()
+            torch.distributed.all_gather_object(gathered, rows)
+            rows = [r for part in gathered for r in part]
+        unique: dict[int, dict[str, dict[str, float]]] = {}
+        for index, row in sorted(rows, key=lambda r: r[0]):
+            unique.setdefault(index, row)  # a padding repeat of a sequence counts once
+        totals: dict[str, dict[str, float]] = {}
+        for row in unique.values():  # added in dataset order, so any sharding adds alike
+            for condition, sums in row.items():
+                into = totals.setdefault(condition, {})
+                for key, value in sums.items():
+                    into[key] = into.get(key, 0.0) + value
+        for condition, sums in totals.items():
+            for name, value in scores_from_sums(sums).items():
+                # every process holds the same value: "max" keeps it exact (a mean of the copies need not)
+                self.log(f"test/{condition}/{name}", value, sync_dist=True, reduce_fx="max")
+        self._test_rows = []
 
     def on_before_optimizer_step(self, optimizer: torch.optim.Optimizer) -> None:
         for name, p in self.named_parameters():

@@ -7,8 +7,9 @@ import os
 import subprocess
 import sys
 
+import pytest
 import torch
-from conftest import ROOT, tiny_args
+from conftest import ROOT, load_script, tiny_args
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from pvmdnn.evaluation import CONDITIONS, METRICS
@@ -85,3 +86,41 @@ def test_two_processes_stop_at_the_same_planned_epoch(tmp_path, tiny_data_dir):
     assert planned is not None and planned < 2000
     assert last["epoch"] == planned - 1  # the last epoch trained is the plan's last
     assert "`max_epochs=" + str(planned) + "` reached" in proc.stdout + proc.stderr
+
+
+def logged_test_scores(run_dir) -> dict[str, float]:
+    """The ``test/...`` scalars of the one TensorBoard run under ``run_dir`` (written by rank 0)."""
+    runs = sorted(run_dir.glob("version_*"))
+    assert len(runs) == 1, runs
+    acc = EventAccumulator(str(runs[0]), size_guidance={"scalars": 0})
+    acc.Reload()
+    return {tag: acc.Scalars(tag)[-1].value for tag in acc.Tags()["scalars"] if tag.startswith("test/")}
+
+
+def test_trainer_test_on_two_processes_scores_like_one_process(tmp_path, tiny_data_dir):
+    """trainer.test over 2 DDP processes on 3 test sequences (the sampler repeats one to fill the 2nd shard):
+    every score equals the one-process score of the same checkpoint, to float rounding."""
+    data = ["--data.init_args.num_test_sequences", "3", "--model.init_args.ers", "{window: 4, iterations: 4}"]
+    fit = tiny_args(tmp_path, tiny_data_dir, "--trainer.max_epochs", "1", "--test_after_fit", "false", *data)
+    cli = load_script("fit").main(fit)
+    assert len(cli.datamodule.test_dataloader().dataset) == 3
+    ckpt = str(next((tmp_path / "runs" / "tiny").rglob("last.ckpt")))
+    test = tiny_args(tmp_path, tiny_data_dir, *data, "--ckpt_path", ckpt)
+    one = {k: float(v) for k, v in load_script("test").main(test).items()}  # one process, in this one
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    ddp = ["--trainer.devices", "2", "--trainer.strategy", "ddp", "--trainer.logger.init_args.name", "ddp"]
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "test.py"), *test, *ddp],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    two = logged_test_scores(tmp_path / "runs" / "ddp")
+    expected = {f"test/{c}/{m}" for c in CONDITIONS for m in METRICS}
+    expected |= {f"test/{p}/{m}" for p in ("replay", "primitive_mean") for m in ("vision_mse", "joint_rmse_deg")}
+    assert set(one) == set(two) == expected
+    for tag, value in one.items():
+        assert two[tag] == pytest.approx(value, rel=1e-5, abs=1e-7), tag
