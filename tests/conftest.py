@@ -17,6 +17,36 @@ import torch  # noqa: E402
 
 torch.set_num_threads(1)
 
+
+def _test_device() -> torch.device:
+    name = os.environ.get("PVMDNN_TEST_DEVICE", "cpu")
+    try:
+        return torch.device(name)
+    except RuntimeError:
+        raise pytest.UsageError(
+            f"PVMDNN_TEST_DEVICE={name!r} is not a torch device; expected cpu, cuda or cuda:N"
+        ) from None
+
+
+#: Where the tests marked ``device`` (device-independent equivalence tests) run: ``PVMDNN_TEST_DEVICE``,
+#: default cpu (benchmarks/gpu_check.sh sets cuda). Their numbers must hold on any device.
+TEST_DEVICE = _test_device()
+
+
+def pytest_configure(config) -> None:
+    if TEST_DEVICE.type == "cuda":
+        if not torch.cuda.is_available():
+            raise pytest.UsageError(
+                f"PVMDNN_TEST_DEVICE={TEST_DEVICE} but torch.cuda.is_available() is False "
+                f"(torch {torch.__version__}, built for CUDA {torch.version.cuda}): no CUDA device to test on"
+            )
+        # the equivalence tests' tolerances are float32 / float64 ones: no TF32, no nondeterministic kernels
+        torch.backends.cudnn.allow_tf32 = False
+        torch.backends.cuda.matmul.allow_tf32 = False
+        torch.backends.cudnn.deterministic = True
+        torch.backends.cudnn.benchmark = False
+
+
 from pvmdnn.codec import SoftmaxCodec  # noqa: E402
 from pvmdnn.config import ProprioceptivePathwayConfig, VisualPathwayConfig  # noqa: E402
 from pvmdnn.network import PVMDNN  # noqa: E402

@@ -8,6 +8,7 @@ import math
 
 import pytest
 import torch
+from conftest import TEST_DEVICE
 
 from pvmdnn.config import ProprioceptivePathwayConfig, VisualPathwayConfig
 from pvmdnn.ers import (
@@ -64,6 +65,13 @@ def trained():
         opt.step()
     net.zero_grad(set_to_none=True)
     return net, vision, motor
+
+
+@pytest.fixture(scope="module")
+def trained_on_device(trained):
+    """``trained`` on ``TEST_DEVICE`` (the tests marked ``device``; see tests/conftest.py)."""
+    net, vision, motor = trained
+    return copy.deepcopy(net).to(TEST_DEVICE), vision.to(TEST_DEVICE), motor.to(TEST_DEVICE)
 
 
 def small_config(**kw) -> ERSConfig:
@@ -126,17 +134,20 @@ def test_result_fields(trained):
     assert sub.vision.shape == (1, t, 12, 16) and sub.window_start is res.window_start
 
 
-def test_zero_weights_reproduce_the_closed_loop(trained):
+@pytest.mark.device
+def test_zero_weights_reproduce_the_closed_loop(trained_on_device):
     """Without minimisation the sliding warm start must reproduce one closed-loop trajectory.
 
     In float64: in float32 the window's re-rollouts and the single rollout may differ by rounding
     (about 1e-6 after 8 steps since the strided V_M -> V_S conv runs on the native kernel at batch 1).
     """
-    net, vision, motor = trained
+    net, vision, motor = trained_on_device
     net = copy.deepcopy(net).double()
     vision, motor = vision.double(), motor.double()
     ers = ErrorRegression(net, small_config(window=2, iterations=2))
-    res = ers.run(vision, motor, steps=8, modality=torch.zeros(N_SEQ, 2, dtype=torch.float64), record="all")
+    res = ers.run(
+        vision, motor, steps=8, modality=torch.zeros(N_SEQ, 2, dtype=torch.float64, device=TEST_DEVICE), record="all"
+    )
     with torch.no_grad():
         r = net.rollout(net.neutral_initial_internal(N_SEQ), 8, "closed", vision, motor, record="all")
     torch.testing.assert_close(res.vision, r.vision, rtol=0, atol=1e-12)
@@ -145,11 +156,12 @@ def test_zero_weights_reproduce_the_closed_loop(trained):
         torch.testing.assert_close(res.activations[k], x, rtol=0, atol=1e-12)
 
 
+@pytest.mark.device
 @pytest.mark.parametrize("dtype,atol", [(torch.float64, 1e-10), (torch.float32, 1e-4)])
-def test_batched_equals_one_by_one(trained, dtype, atol):
+def test_batched_equals_one_by_one(trained_on_device, dtype, atol):
     # float32: Adam's normalised step amplifies summation-order differences of batched vs
     # single convolutions (~1e-5); float64 shows the elements are exactly independent.
-    net, vision, motor = trained
+    net, vision, motor = trained_on_device
     net = copy.deepcopy(net).to(dtype)
     vision, motor = vision.to(dtype), motor.to(dtype)
     ers = ErrorRegression(net, small_config(modality="vision"))
@@ -162,8 +174,9 @@ def test_batched_equals_one_by_one(trained, dtype, atol):
             torch.testing.assert_close(batched.activations[k][i : i + 1], x, rtol=0, atol=atol)
 
 
-def test_two_conditions_in_one_batch(trained):
-    net, vision, motor = trained
+@pytest.mark.device
+def test_two_conditions_in_one_batch(trained_on_device):
+    net, vision, motor = trained_on_device
     net = copy.deepcopy(net).double()
     v, m = vision[:1].double().expand(2, -1, -1, -1), motor[:1].double().expand(2, -1, -1, -1)
     ers = ErrorRegression(net, small_config())
@@ -351,8 +364,9 @@ def test_only_the_chosen_layers_initial_states_are_optimised(trained):
     assert everything.final_window_initial["VM"].abs().sum() > 0  # the default optimises all six
 
 
-def test_per_condition_layers_in_one_batch_match_each_condition_alone(trained):
-    net, vision, motor = trained
+@pytest.mark.device
+def test_per_condition_layers_in_one_batch_match_each_condition_alone(trained_on_device):
+    net, vision, motor = trained_on_device
     net = copy.deepcopy(net).double()
     v, m = vision[:1].double().expand(2, -1, -1, -1), motor[:1].double().expand(2, -1, -1, -1)
     layers = {"vision": ("VF", "VM", "VS", "PS"), "motor": ("PF", "PM", "PS")}

@@ -1,4 +1,6 @@
-"""The fast rollout (pvmdnn.fast) against the plain reference: outputs and gradients."""
+"""The fast rollout (pvmdnn.fast) against the plain reference: outputs and gradients.
+
+The tests marked ``device`` run on ``PVMDNN_TEST_DEVICE`` (default cpu; see tests/conftest.py)."""
 
 from __future__ import annotations
 
@@ -7,7 +9,7 @@ import json
 
 import pytest
 import torch
-from conftest import load_script
+from conftest import TEST_DEVICE, load_script
 
 import pvmdnn.fast as fast
 from pvmdnn.config import ProprioceptivePathwayConfig, VisualPathwayConfig
@@ -43,7 +45,7 @@ def make_net(kind: str, dtype=torch.float64, seed: int = 0) -> PVMDNN:
         for name, p in net.named_parameters():
             if ".b_" in name:
                 p.normal_(0, 0.3)
-    return net.to(dtype)
+    return net.to(dtype).to(TEST_DEVICE)
 
 
 def make_inputs(net: PVMDNN, batch: int, steps: int, seed: int = 1):
@@ -53,7 +55,11 @@ def make_inputs(net: PVMDNN, batch: int, steps: int, seed: int = 1):
     vision = (torch.rand(batch, steps + 1, h, w, generator=g) * 2 - 1).to(dtype)
     motor = torch.softmax(torch.randn(batch, steps + 1, net.num_joints, net.softmax_units, generator=g), -1)
     init = {k: 0.5 * torch.randn(batch, *net.layer_shape(k), generator=g) for k in LAYERS}
-    return vision, motor.to(dtype), {k: x.to(dtype) for k, x in init.items()}
+    return (
+        vision.to(TEST_DEVICE),
+        motor.to(dtype).to(TEST_DEVICE),
+        {k: x.to(TEST_DEVICE, dtype) for k, x in init.items()},
+    )
 
 
 def run(net: PVMDNN, impl: str, mode: str, steps: int, vision, motor, init, record=LAYERS, state_v=None, teacher=0.0):
@@ -98,6 +104,7 @@ def assert_close(ref: dict, got: dict, rtol: float, atol: float, what: str) -> N
         torch.testing.assert_close(b, a, rtol=rtol, atol=atol, msg=lambda m, k=k: f"{what} {k}: {m}")
 
 
+@pytest.mark.device
 @pytest.mark.parametrize("kind", sorted(CONFIGS))
 @pytest.mark.parametrize("mode", MODES)
 @pytest.mark.parametrize("layout", ["nchw", "channels_last"])
@@ -111,6 +118,7 @@ def test_fast_matches_reference_tiny(kind, mode, layout, monkeypatch):
     assert_close(ref[1], got[1], 1e-10, 1e-12, f"{kind}/{mode} grad")
 
 
+@pytest.mark.device
 @pytest.mark.parametrize("kind", sorted(CONFIGS))
 @pytest.mark.parametrize("mode", MODES)
 @pytest.mark.parametrize("layout", ["nchw", "channels_last"])
@@ -126,6 +134,7 @@ def test_fast_matches_reference_with_teacher_forcing(kind, mode, layout, teacher
     assert_close(ref[1], got[1], 1e-10, 1e-12, f"{kind}/{mode}/β={teacher} grad")
 
 
+@pytest.mark.device
 @pytest.mark.parametrize("impl", ["reference", "fast"])
 def test_teacher_forcing_spans_closed_to_open_loop(impl):
     """β = 0 is the closed loop, β = 1 gives the open loop's predictions, in between differs from both."""
@@ -147,6 +156,7 @@ def test_teacher_forcing_spans_closed_to_open_loop(impl):
         net.rollout(init, 5, "closed", vision[:, :1], motor, teacher_forcing=0.5)
 
 
+@pytest.mark.device
 @pytest.mark.parametrize("record", [(), ("VF",), ("PM", "VS")])
 def test_fast_matches_reference_partial_record(record):
     net = make_net("tiny")
@@ -157,6 +167,7 @@ def test_fast_matches_reference_partial_record(record):
     assert_close(ref[1], got[1], 1e-10, 1e-12, "grad")
 
 
+@pytest.mark.device
 @pytest.mark.parametrize("mode", MODES)
 @pytest.mark.parametrize("batch", [2, 5])  # NCHW and channels_last paths
 def test_fast_matches_reference_table1_float32(mode, batch):
@@ -173,6 +184,7 @@ def test_fast_matches_reference_table1_float32(mode, batch):
         assert ((a - b).abs().max() / scale).item() < 1e-3, f"table1/{mode} grad {k}"
 
 
+@pytest.mark.device
 def test_table1_float64_exact():
     net = make_net("table1")
     vision, motor, init = make_inputs(net, batch=2, steps=3)
@@ -182,6 +194,7 @@ def test_table1_float64_exact():
     assert_close(ref[1], got[1], 1e-9, 1e-12, "grad")
 
 
+@pytest.mark.device
 def test_state_with_context_activations():
     """A State whose v is not tanh(u) (ERS window starts): both u and v are inputs."""
     net = make_net("even")
@@ -234,6 +247,7 @@ def ers_like(net: PVMDNN, impl: str, window: int, batch: int, iterations: int = 
     return grads, {k: x.detach() for k, x in u.items()}
 
 
+@pytest.mark.device
 @pytest.mark.parametrize("kind", ["tiny", "table1"])
 def test_ers_like_gradients_only_to_initial_states(kind):
     net = make_net(kind)
@@ -244,6 +258,7 @@ def test_ers_like_gradients_only_to_initial_states(kind):
     assert_close(u_ref, u_fast, 1e-9, 1e-11, "ERS states")
 
 
+@pytest.mark.device
 def test_no_grad_rollout_and_continuation():
     """Generation without autograd, and continuing from the final state with gradients."""
     net = make_net("tiny")
@@ -265,6 +280,7 @@ def test_no_grad_rollout_and_continuation():
     assert_close(outs["reference"][1], outs["fast"][1], 1e-10, 1e-12, "continued gradient")
 
 
+@pytest.mark.device
 def test_weights_are_not_copied():
     """Derived weights come from the parameters of each call: changing a kernel changes the output."""
     net = make_net("even")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from conftest import TINY_IMAGE, smooth_sequences, tiny_network
+from conftest import TEST_DEVICE, TINY_IMAGE, smooth_sequences, tiny_network
 
 from pvmdnn.config import ProprioceptivePathwayConfig, VisualPathwayConfig
 from pvmdnn.network import LAYERS, PVMDNN, State, prediction_errors
@@ -47,7 +47,7 @@ def act(u):
 
 def numpy_step(net: PVMDNN, u: dict, v: dict, vision_in: np.ndarray, motor_in: np.ndarray):
     """Eq. (1)-(4) for one sequence, written term by term from the paper."""
-    P = {n: p.detach().double().numpy() for n, p in net.named_parameters()}
+    P = {n: p.detach().cpu().double().numpy() for n, p in net.named_parameters()}
     vis, pro = net.visual, net.proprio
     s0, s1, s2 = vis.strides
     tf, tm, ts = (vis.tau[k] for k in ("VF", "VM", "VS"))
@@ -85,21 +85,36 @@ def numpy_step(net: PVMDNN, u: dict, v: dict, vision_in: np.ndarray, motor_in: n
     return un, vn, v_out, e / e.sum(-1, keepdims=True)
 
 
-def test_step_matches_direct_computation_of_eq_1_to_4(tiny_net):
+@pytest.fixture
+def device_net() -> PVMDNN:
+    """The tiny network on ``TEST_DEVICE`` (tests marked ``device``)."""
+    return tiny_network().to(TEST_DEVICE)
+
+
+def on_device(*arrays: np.ndarray) -> list[torch.Tensor]:
+    return [torch.from_numpy(a).to(TEST_DEVICE) for a in arrays]
+
+
+def numpy_of(x: torch.Tensor) -> np.ndarray:
+    return x.detach().cpu().numpy()
+
+
+@pytest.mark.device
+def test_step_matches_direct_computation_of_eq_1_to_4(device_net):
     vision, motor, _ = smooth_sequences(3, 4, TINY_IMAGE)
-    idx = torch.arange(3)
-    u0 = tiny_net.learned_initial_internal(idx)
-    rollout = tiny_net.rollout(u0, 3, "open", torch.from_numpy(vision), torch.from_numpy(motor), record="all")
+    idx = torch.arange(3, device=TEST_DEVICE)
+    u0 = device_net.learned_initial_internal(idx)
+    rollout = device_net.rollout(u0, 3, "open", *on_device(vision, motor), record="all")
     for b in range(3):
-        u = {k: x[b].detach().double().numpy() for k, x in u0.items()}
+        u = {k: numpy_of(x[b]).astype(np.float64) for k, x in u0.items()}
         v = {k: np.tanh(x) for k, x in u.items()}  # initial activations: tanh(u^0)
         for t in range(3):
-            u, v, v_out, p_out = numpy_step(tiny_net, u, v, vision[b, t], motor[b, t])
+            u, v, v_out, p_out = numpy_step(device_net, u, v, vision[b, t], motor[b, t])
             for k in LAYERS:
-                np.testing.assert_allclose(rollout.internal[k][b, t].detach().numpy(), u[k], atol=1e-5)
-                np.testing.assert_allclose(rollout.activations[k][b, t].detach().numpy(), v[k], atol=1e-5)
-            np.testing.assert_allclose(rollout.vision[b, t].detach().numpy(), v_out, atol=1e-5)
-            np.testing.assert_allclose(rollout.motor[b, t].detach().numpy(), p_out, atol=1e-5)
+                np.testing.assert_allclose(numpy_of(rollout.internal[k][b, t]), u[k], atol=1e-5)
+                np.testing.assert_allclose(numpy_of(rollout.activations[k][b, t]), v[k], atol=1e-5)
+            np.testing.assert_allclose(numpy_of(rollout.vision[b, t]), v_out, atol=1e-5)
+            np.testing.assert_allclose(numpy_of(rollout.motor[b, t]), p_out, atol=1e-5)
 
 
 def test_leaky_integration_of_a_layer_without_drive():
@@ -155,36 +170,38 @@ def test_modes_feed_back_or_take_external_inputs(tiny_net, mode, vision_follows,
     torch.testing.assert_close(by_vision.vision[:, 0], base.vision[:, 0])  # step 0 is identical
 
 
-def test_closed_loop_feeds_predictions_back(tiny_net):
-    vision, motor, _ = smooth_sequences(2, 5, TINY_IMAGE)
-    vision, motor = torch.from_numpy(vision), torch.from_numpy(motor)
-    u0 = tiny_net.learned_initial_internal(torch.arange(2))
-    closed = tiny_net.rollout(u0, 4, "closed", vision, motor)
+@pytest.mark.device
+def test_closed_loop_feeds_predictions_back(device_net):
+    vision, motor = on_device(*smooth_sequences(2, 5, TINY_IMAGE)[:2])
+    u0 = device_net.learned_initial_internal(torch.arange(2, device=TEST_DEVICE))
+    closed = device_net.rollout(u0, 4, "closed", vision, motor)
     fed = torch.cat([vision[:, :1], closed.vision[:, :-1]], 1)
     fed_motor = torch.cat([motor[:, :1], closed.motor[:, :-1]], 1)
-    opened = tiny_net.rollout(u0, 4, "open", fed, fed_motor)
+    opened = device_net.rollout(u0, 4, "open", fed, fed_motor)
     torch.testing.assert_close(opened.vision, closed.vision)
     torch.testing.assert_close(opened.motor, closed.motor)
 
 
-def test_rollout_continues_from_final_state(tiny_net):
-    vision, motor, _ = smooth_sequences(1, 6, TINY_IMAGE)
-    vision, motor = torch.from_numpy(vision), torch.from_numpy(motor)
-    u0 = tiny_net.learned_initial_internal(torch.arange(1))
-    whole = tiny_net.rollout(u0, 6, "open", vision, motor)
-    first = tiny_net.rollout(u0, 3, "open", vision, motor)
-    second = tiny_net.rollout(first.final, 3, "open", vision[:, 3:], motor[:, 3:])
+@pytest.mark.device
+def test_rollout_continues_from_final_state(device_net):
+    vision, motor = on_device(*smooth_sequences(1, 6, TINY_IMAGE)[:2])
+    u0 = device_net.learned_initial_internal(torch.arange(1, device=TEST_DEVICE))
+    whole = device_net.rollout(u0, 6, "open", vision, motor)
+    first = device_net.rollout(u0, 3, "open", vision, motor)
+    second = device_net.rollout(first.final, 3, "open", vision[:, 3:], motor[:, 3:])
     torch.testing.assert_close(torch.cat([first.vision, second.vision], 1), whole.vision)
     assert isinstance(first.final, State)
 
 
-def test_loss_matches_eq_6_and_7(tiny_net):
-    vision, motor, _ = smooth_sequences(2, 5, TINY_IMAGE)
-    vision, motor = torch.from_numpy(vision), torch.from_numpy(motor)
-    r = tiny_net.rollout(tiny_net.learned_initial_internal(torch.arange(2)), 4, "closed", vision, motor)
+@pytest.mark.device
+def test_loss_matches_eq_6_and_7(device_net):
+    vision, motor = on_device(*smooth_sequences(2, 5, TINY_IMAGE)[:2])
+    r = device_net.rollout(
+        device_net.learned_initial_internal(torch.arange(2, device=TEST_DEVICE)), 4, "closed", vision, motor
+    )
     e_v, e_p = prediction_errors(r, vision[:, 1:], motor[:, 1:])
-    v, vt = r.vision.detach().double().numpy(), vision[:, 1:].double().numpy()
-    y, yt = r.motor.detach().double().numpy(), motor[:, 1:].double().numpy()
+    v, vt = numpy_of(r.vision).astype(np.float64), numpy_of(vision[:, 1:]).astype(np.float64)
+    y, yt = numpy_of(r.motor).astype(np.float64), numpy_of(motor[:, 1:]).astype(np.float64)
     for b in range(2):
         np.testing.assert_allclose(e_v[b].item(), ((vt[b] - v[b]) ** 2).sum(), rtol=1e-5)
         np.testing.assert_allclose(e_p[b].item(), (yt[b] * np.log(yt[b] / y[b])).sum(), rtol=1e-4)
