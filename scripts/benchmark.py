@@ -235,8 +235,10 @@ def time_compiled(nets: dict, vision, motor, steps, window, iterations, repeats,
     }
     for key, make in work.items():
         run = make(nets["compiled"])
+        sync(device)
         t0 = time.perf_counter()
         run()  # compiles
+        sync(device)
         first = time.perf_counter() - t0
         r = time_pair(lambda impl, make=make: make(nets[impl]), repeats, warmup, device, ("reference", "compiled"))
         r["first_call_s"] = first
@@ -316,6 +318,32 @@ def peak_rss(impl: str, tiny: bool, threads: int) -> float | None:
         return None
 
 
+def peak_cuda_memory(nets: dict, vision, motor, steps: int) -> dict[str, float]:
+    """Peak CUDA memory (MiB, ``torch.cuda.max_memory_allocated``) of one training epoch of each implementation."""
+    out = {}
+    for impl in IMPLS:
+        run = TrainEpoch(nets[impl], vision, motor, steps)
+        torch.cuda.synchronize()
+        torch.cuda.reset_peak_memory_stats()
+        run()
+        torch.cuda.synchronize()
+        out[impl] = torch.cuda.max_memory_allocated() / 2**20
+    return out
+
+
+def cuda_info(device: torch.device) -> dict:
+    """What the JSON should say about the GPU (nothing on CPU)."""
+    if device.type != "cuda":
+        return {}
+    return {
+        "gpu": torch.cuda.get_device_name(device),
+        "cuda": torch.version.cuda,
+        "cudnn": torch.backends.cudnn.version(),
+        "cudnn_allow_tf32": torch.backends.cudnn.allow_tf32,  # convolutions in TF32 (PyTorch's default)
+        "matmul_allow_tf32": torch.backends.cuda.matmul.allow_tf32,
+    }
+
+
 # ---------------------------------------------------------------------------- main
 def check_same(net_ref: PVMDNN, net_fast: PVMDNN, vision, motor, steps: int) -> float:
     """Max abs difference of the closed-loop predictions of the two implementations."""
@@ -355,7 +383,10 @@ def main(argv: list[str] | None = None) -> dict:
         rss_child(args.rss_child, args.tiny, args.threads)
         return {}
     if args.device == "cuda" and not torch.cuda.is_available():
-        ap.error("--device cuda: CUDA is not available")
+        ap.error(
+            f"--device cuda: no CUDA device is visible to torch {torch.__version__} (built for CUDA "
+            f"{torch.version.cuda}); run on a machine with an NVIDIA GPU and a CUDA build of torch, or use --device cpu"
+        )
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     repeats = args.repeats if args.repeats is not None else (1 if args.quick else 5)
@@ -406,6 +437,7 @@ def main(argv: list[str] | None = None) -> dict:
     rss = {
         impl: (None if args.no_rss or device.type != "cpu" else peak_rss(impl, tiny, args.threads)) for impl in IMPLS
     }
+    gpu_memory = peak_cuda_memory(nets, vision, motor, steps) if device.type == "cuda" else None
     uses_ers = ERSStep(nets["fast"], vision[:1], motor[:1], window, iterations).uses_ers
     report = {
         "config": {
@@ -427,6 +459,7 @@ def main(argv: list[str] | None = None) -> dict:
             "cpu_count": os.cpu_count(),
             "torch_compile": "reference step compiled (compiled_reference)" if args.compile else "not used",
             "allocator": "keep_freed_memory" if allocator_tuned else "default",
+            **cuda_info(device),
         },
         "closed_loop_max_abs_diff": max_diff,
         "results": results,
@@ -434,6 +467,8 @@ def main(argv: list[str] | None = None) -> dict:
         "matmul_1024_gflops": gemm,
         "peak_rss_mib": rss,
     }
+    if gpu_memory is not None:
+        report["peak_cuda_memory_mib"] = gpu_memory
     if compiled is not None:
         report["compiled_reference"] = compiled
     rows = [
@@ -458,6 +493,11 @@ def main(argv: list[str] | None = None) -> dict:
         print(
             f"{'peak RSS of a training epoch (MiB)':44s} "
             + " ".join(f"{v:11.0f} " if v is not None else f"{'n/a':>11s} " for v in (rss["reference"], rss["fast"]))
+        )
+    if gpu_memory is not None:
+        print(
+            f"{'peak CUDA memory of a training epoch (MiB)':44s} "
+            f"{gpu_memory['reference']:11.0f}  {gpu_memory['fast']:11.0f}"
         )
     if compiled is not None:
         for key, r in compiled.items():
