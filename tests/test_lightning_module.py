@@ -362,6 +362,25 @@ def tiny_test_datamodule(tmp_path, labelled: bool = True):
     return SequenceDataModule(train_path=str(train), test_path=str(path))
 
 
+def three_test_sequences_datamodule(tmp_path, batch_size: int | None):
+    """Three smooth training sequences and three labelled test sequences, each two of them joined."""
+    import numpy as np
+
+    from datamodules import SequenceDataModule
+    from datamodules.sequences import save_sequences
+
+    vision, motor, joints = smooth_sequences(3, 6, TINY_IMAGE)
+    train = save_sequences(tmp_path / "train.npz", vision=vision, motor=motor, joints=joints)
+    orders = [(2, 0), (1, 2), (0, 1)]
+    test = {
+        key: np.stack([np.concatenate([x[a, :1], x[a, 1:], x[b, 1:]]) for a, b in orders])
+        for key, x in (("vision", vision), ("motor", motor), ("joints", joints))
+    }
+    test["labels"] = np.array([[a] + [p for p in (a, b) for _ in range(5)] for a, b in orders])
+    path = save_sequences(tmp_path / "test.npz", **test)
+    return SequenceDataModule(train_path=str(train), test_path=str(path), batch_size=batch_size)
+
+
 def tiny_test_metrics(dm, test_steps: int = 4, **ers) -> dict[str, float]:
     """``trainer.test`` of an untrained tiny module with the given ERS settings."""
     import lightning as L
@@ -387,6 +406,28 @@ def test_trainer_test_logs_the_replay_yardsticks_only_where_every_step_is_labell
         assert float(metrics["test/primitive_mean/joint_rmse_deg"]) > 0
     else:
         assert replay == set()
+
+
+def test_trainer_test_scores_pool_over_batches_like_one_batch(tmp_path):
+    """Test batches of 2 and 1 sequences give the scores of one batch of all 3 (not a mean of batch means)."""
+    from pvmdnn.evaluation import experiment2_scores
+
+    settings = {"test_steps": 8, "window": 3, "iterations": 2}
+    whole = tiny_test_metrics(three_test_sequences_datamodule(tmp_path / "a", None), **settings)
+    split = tiny_test_metrics(three_test_sequences_datamodule(tmp_path / "b", 2), **settings)
+    assert whole.keys() == split.keys() and len(whole) == 20  # 4 conditions x 4 metrics + 2 yardsticks x 2
+    for key, value in whole.items():
+        assert split[key] == pytest.approx(value, rel=1e-5, abs=1e-7), key
+    # the batches' own scores differ, and their plain mean is not the pooled score
+    dm = three_test_sequences_datamodule(tmp_path / "c", 2)
+    dm.setup("test")
+    module = make_module(ers={"window": 3, "iterations": 2}, test_steps=8)
+    parts = [
+        experiment2_scores(module.network, module.codec, b, module.ers_config, None, ["entrain_vision"], 8)[0]
+        for b in dm.test_dataloader()
+    ]
+    means = [p["entrain_vision"]["joint_rmse_deg"] for p in parts]
+    assert len(means) == 2 and sum(means) / 2 != pytest.approx(whole["test/entrain_vision/joint_rmse_deg"], rel=1e-3)
 
 
 def test_trainer_test_takes_the_ers_subspace_from_the_training_sequences(tmp_path):
