@@ -5,6 +5,8 @@
 # (srun, with --ntasks-per-node equal to trainer.devices); see the README.
 # Metrics are averaged over processes (sync_dist); figures are drawn by rank 0 only. The batch
 # (all primitives by default) is split across processes by the distributed sampler.
+# trainer.test splits the test sequences over the processes and pools every sequence once:
+# its scores are one process's (docs/scaling.md).
 trainer:
   accelerator: auto             # gpu where available; on CPU-only machines DDP runs over gloo
   strategy: ddp
