@@ -646,12 +646,6 @@ def scores_from_sums(sums: dict[str, Tensor | float]) -> dict[str, float]:
     return out
 
 
-def _condition_scores(
-    result: ERSResult, batch: dict[str, Tensor], codec: SoftmaxCodec, target: RecognitionTarget | None, skip: int
-) -> dict[str, float]:
-    return scores_from_sums(condition_sums(result, batch, codec, target, skip))
-
-
 def experiment2_sums(
     network: PVMDNN,
     codec: SoftmaxCodec,
