@@ -35,6 +35,8 @@ CONDITIONS: dict[str, tuple[str, str]] = {
     "entrain_motor": ("entrain", "motor"),
 }
 METRICS = ("vision_mse", "joint_rmse_deg", "recognition_acc", "gesture_type_acc")
+#: The extra metric of the ERS conditions: the mean Adam updates per time step (t >= 1).
+ERS_METRICS = ("ers_iterations",)
 
 
 @dataclass
@@ -591,7 +593,8 @@ def condition_sums(
         ``vision_n`` (their number), ``joint_se`` (Σ over frames and joints of the squared angle error,
         deg^2) and ``joint_n``, ``recognition_hits`` / ``recognition_n`` and ``gesture_hits`` /
         ``gesture_n`` (correctly labelled and scored steps; NaN for a sequence with an unlabelled step,
-        or without ``target``).
+        or without ``target``); for ERS also ``ers_iterations_sum`` / ``ers_iterations_n`` (Adam updates
+        over the time steps t >= 1, and their number).
     """
     steps = result.vision.shape[1]
     length = batch["vision"].shape[1]
@@ -606,6 +609,10 @@ def condition_sums(
         "joint_se": err_j.flatten(1).sum(1),
         "joint_n": err_j.new_full((b,), float(err_j[0].numel())),
     }
+    if result.iterations is not None and steps > 1:  # ERS: t = 0 has an empty window and no updates
+        updates = result.iterations[:, 1:].double()  # (B, T' - 1)
+        sums["ers_iterations_sum"] = updates.sum(1)
+        sums["ers_iterations_n"] = updates.new_full((b,), float(updates.shape[1]))
     labels = batch["labels"][:, :steps]  # (B, T')
     nan = err_v.new_full((b,), math.nan)
     if target is None:
@@ -626,8 +633,9 @@ def scores_from_sums(sums: dict[str, Tensor | float]) -> dict[str, float]:
     """Scores from the sums of :func:`condition_sums` (or :func:`replay_sums`), each already added over sequences.
 
     ``vision_mse`` = Σ vision_se / Σ vision_n, ``joint_rmse_deg`` = sqrt(Σ joint_se / Σ joint_n),
-    ``recognition_acc`` = Σ recognition_hits / Σ recognition_n, ``gesture_type_acc`` likewise; NaN where
-    nothing is scored. Only the metrics whose sums are given are returned.
+    ``recognition_acc`` = Σ recognition_hits / Σ recognition_n, ``gesture_type_acc`` likewise,
+    ``ers_iterations`` = Σ ers_iterations_sum / Σ ers_iterations_n; NaN where nothing is scored. Only the
+    metrics whose sums are given are returned.
     """
     total = {k: float(v.sum()) if isinstance(v, Tensor) else float(v) for k, v in sums.items()}
 
@@ -643,6 +651,8 @@ def scores_from_sums(sums: dict[str, Tensor | float]) -> dict[str, float]:
         out["recognition_acc"] = ratio("recognition_hits", "recognition_n")
     if "gesture_hits" in total:
         out["gesture_type_acc"] = ratio("gesture_hits", "gesture_n")
+    if "ers_iterations_sum" in total:
+        out["ers_iterations"] = ratio("ers_iterations_sum", "ers_iterations_n")
     return out
 
 
@@ -742,7 +752,10 @@ def experiment2_scores(
 
     Returns:
         (condition -> metric -> value, condition -> :class:`ERSResult`); the metrics pool over every
-        scored frame (step) of the batch's sequences (:func:`scores_from_sums`).
+        scored frame (step) of the batch's sequences (:func:`scores_from_sums`). They are :data:`METRICS`,
+        and for the ERS conditions also :data:`ERS_METRICS` (``ers_iterations``: the mean Adam updates
+        per time step, ``config.iterations`` unless ``config.stop_error`` / ``stop_improvement`` /
+        ``budget_ms`` stop them earlier).
     """
     sums, results = experiment2_sums(
         network, codec, batch, config, target, conditions, steps, progress, record, subspace

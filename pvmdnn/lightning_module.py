@@ -81,8 +81,8 @@ class PVMDNNModule(L.LightningModule):
         num_sequences: Training sequences, one u^0 each (linked from the data).
         codec: Keyword arguments of :class:`~pvmdnn.codec.SoftmaxCodec` (linked from the data),
             used to decode predicted softmax codes to angles.
-        visual: Visual pathway sizes (Table 1 by default).
-        proprio: Proprioceptive pathway sizes (Table 1 by default).
+        visual: Visual pathway sizes (Table 1 by default); from Python a mapping of its fields is accepted too.
+        proprio: Proprioceptive pathway sizes (Table 1 by default); a mapping too.
         impl: ``"fast"`` or ``"reference"`` implementation of the equations.
         optimizer: Optimizer factory over the parameters (YAML ``class_path``/``init_args``);
             the paper: Adam, lr 0.001.
@@ -200,6 +200,10 @@ class PVMDNNModule(L.LightningModule):
         if image_log_every_n_epochs < 1:
             raise ValueError(f"model.image_log_every_n_epochs must be >= 1, got {image_log_every_n_epochs}")
         self.save_hyperparameters(ignore=["optimizer", "lr_scheduler"])
+        if isinstance(visual, dict):  # e.g. PVMDNNModule(..., visual={"channels": [4, 8, 12]}) from Python
+            visual = VisualPathwayConfig(**visual)
+        if isinstance(proprio, dict):
+            proprio = ProprioceptivePathwayConfig(**proprio)
         self.network = PVMDNN(image_size, num_joints, softmax_units, num_sequences, visual, proprio, impl)
         codec = dict(codec or {})
         codec.setdefault("units", softmax_units)
@@ -291,6 +295,20 @@ class PVMDNNModule(L.LightningModule):
         self._recognition: dict[str, RecognitionTarget] | None = None
         self._subspace: StateSubspace | None = None  # for ers.subspace, from the training sequences at test start
         self._test_rows: list[tuple[int, dict[str, dict[str, float]]]] = []  # per test sequence, this process's
+
+    @classmethod
+    def from_datamodule(cls, datamodule: Any, **kwargs: Any) -> PVMDNNModule:
+        """A module whose data-decided sizes come from ``datamodule.model_sizes()``.
+
+        ``PVMDNNModule.from_datamodule(dm, ers={"window": 30}, motor_weight=50.0)``: the image size,
+        joints, softmax units, number of training sequences and the codec are read from the data (as
+        ``scripts/fit.py`` links them), every other argument is given as for the constructor.
+        """
+        sizes = datamodule.model_sizes()
+        clash = sorted(set(sizes) & set(kwargs))
+        if clash:
+            raise ValueError(f"from_datamodule: {clash} come from the data; do not pass them")
+        return cls(**sizes, **kwargs)
 
     # ------------------------------------------------------------------ closed-loop pass
     @staticmethod
@@ -550,46 +568,114 @@ class PVMDNNModule(L.LightningModule):
         self.log("val/E_V", e_v, batch_size=bs, sync_dist=True)
         self.log("val/E_P", e_p, batch_size=bs, sync_dist=True)
 
-    def on_test_start(self) -> None:
-        self._recognition = None
-        self._replay_train = None
-        self._subspace = None
-        self._test_rows = []
-        dm = getattr(self.trainer, "datamodule", None)
-        if dm is None or not hasattr(dm, "training_batch"):
-            if self.ers_config.needs_training_sequences:
+    def ers_references(
+        self,
+        train: dict[str, Tensor] | None,
+        gestures: list[str] | None,
+        config: ERSConfig | None = None,
+        recognition_layers: list[str] | dict[str, list[str]] | None = None,
+    ) -> tuple[dict[str, RecognitionTarget] | None, StateSubspace | None]:
+        """What ERS and its scores take from the training sequences: the recognition targets of
+        ``recognition_layers`` and the state subspace ``config`` (default ``ers_config``) asks for.
+
+        Args:
+            train: Every training sequence in one batch (``training_batch()`` of the DataModule), or ``None``
+                (recognition scores are then NaN; an ERS config that needs the training runs is refused).
+            gestures: Gesture type of each training sequence.
+            config: ERS settings (default: the model's own).
+            recognition_layers: As the model's argument (default: the model's own).
+        """
+        config = self.ers_config if config is None else config
+        layers = self.recognition_layers if recognition_layers is None else recognition_layers
+        if train is None:
+            if config.needs_training_sequences:
                 raise RuntimeError(
                     "ers.subspace and ers.proposals need the training sequences (a datamodule with "
                     "training_batch()) to take the state subspace and the repertoire from"
                 )
+            return None, None
+        train = outside_inference_mode(train, self.device)
+        with torch.inference_mode(False):
+            recognition = recognition_targets(self.network, train, gestures, layers)
+            subspace = ers_subspace(self.network, train, config)
+        return recognition, subspace
+
+    def ers_sums(
+        self,
+        batch: dict[str, Tensor],
+        config: ERSConfig | None = None,
+        recognition: dict[str, RecognitionTarget] | None = None,
+        subspace: StateSubspace | None = None,
+        conditions: list[str] | None = None,
+        steps: int | None = None,
+        progress=None,
+    ) -> dict[str, dict[str, Tensor]]:
+        """Experiment 2 on ``batch`` as per-sequence sums (:func:`~pvmdnn.evaluation.experiment2_sums`).
+
+        Args:
+            batch: ERS sequences: ``vision`` (B, L, H, W), ``motor`` (B, L, D, S), ``joints`` (B, L, D),
+                ``labels`` (B, L).
+            config: ERS settings (default: the model's ``ers_config``).
+            recognition, subspace: From :meth:`ers_references` (with the same ``config``).
+            conditions: Default: ``test_conditions``.
+            steps: ERS time steps per sequence (default: ``test_steps``).
+            progress: Passed to :meth:`~pvmdnn.ers.ErrorRegression.run`.
+
+        Returns:
+            condition -> sum -> (B,) tensor (:func:`~pvmdnn.evaluation.condition_sums`).
+        """
+        batch = outside_inference_mode(batch, self.device)
+        with torch.inference_mode(False):
+            sums, _ = experiment2_sums(
+                self.network,
+                self.codec,
+                batch,
+                self.ers_config if config is None else config,
+                recognition,
+                self.test_conditions if conditions is None else conditions,
+                self.test_steps if steps is None else steps,
+                progress,
+                subspace=subspace,
+            )
+        return sums
+
+    def ers_scores(
+        self,
+        batch: dict[str, Tensor],
+        config: ERSConfig | None = None,
+        recognition: dict[str, RecognitionTarget] | None = None,
+        subspace: StateSubspace | None = None,
+        conditions: list[str] | None = None,
+        steps: int | None = None,
+        progress=None,
+    ) -> dict[str, dict[str, float]]:
+        """Experiment 2 on ``batch`` as ``trainer.test`` scores it (:func:`~pvmdnn.evaluation.experiment2_scores`).
+
+        Arguments as for :meth:`ers_sums`. Returns condition -> metric -> value, pooled over the batch.
+        """
+        sums = self.ers_sums(batch, config, recognition, subspace, conditions, steps, progress)
+        return {c: scores_from_sums(s) for c, s in sums.items()}
+
+    def on_test_start(self) -> None:
+        self._replay_train = None
+        self._test_rows = []
+        dm = getattr(self.trainer, "datamodule", None)
+        if dm is None or not hasattr(dm, "training_batch"):
+            self._recognition, self._subspace = self.ers_references(None, None)
             return  # no training sequences to recognise: recognition scores are NaN
         train = outside_inference_mode(dm.training_batch(), self.device)
         self._replay_train = {k: train[k] for k in ("vision", "joints")}
-        with torch.inference_mode(False):
-            self._recognition = recognition_targets(
-                self.network, train, dm.sequence_info["gesture"], self.recognition_layers
-            )
-            self._subspace = ers_subspace(self.network, train, self.ers_config)
+        self._recognition, self._subspace = self.ers_references(train, dm.sequence_info["gesture"])
 
     def test_step(self, batch: dict[str, Tensor], batch_idx: int) -> None:
-        """Experiment 2: ERS (visual / proprioceptive PE) and sensory entrainment on test sequences.
+        """Experiment 2: ERS (visual / proprioceptive PE) and sensory entrainment on the test split.
 
         Keeps the per-sequence sums of the scores (:func:`~pvmdnn.evaluation.condition_sums`) of the
         batch's sequences; :meth:`on_test_epoch_end` pools them over every batch and process. Runs with
         gradients even under Lightning's inference mode (inputs are cloned out of it).
         """
         batch = outside_inference_mode(batch)
-        with torch.inference_mode(False):
-            sums, _ = experiment2_sums(
-                self.network,
-                self.codec,
-                batch,
-                self.ers_config,
-                self._recognition,
-                self.test_conditions,
-                self.test_steps,
-                subspace=self._subspace,
-            )
+        sums = self.ers_sums(batch, recognition=self._recognition, subspace=self._subspace)
         bs = batch["vision"].shape[0]
         if "index" in batch:
             index = [int(i) for i in batch["index"]]
@@ -610,7 +696,8 @@ class PVMDNNModule(L.LightningModule):
         self._test_rows += list(zip(index, rows))
 
     def on_test_epoch_end(self) -> None:
-        """Logs ``test/<condition>/{vision_mse, joint_rmse_deg, recognition_acc, gesture_type_acc}``, and,
+        """Logs ``test/<condition>/{vision_mse, joint_rmse_deg, recognition_acc, gesture_type_acc}`` (and
+        ``ers_iterations``, the mean Adam updates per step, for the ERS conditions), and,
         where every step of a test sequence carries its primitive's label, the yardsticks of
         :func:`~pvmdnn.evaluation.replay_sums` (over those sequences only) as ``test/replay/...`` and
         ``test/primitive_mean/...``.

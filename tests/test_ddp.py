@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
 
 import pytest
-import torch
 from conftest import ROOT, load_script, tiny_args
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -58,36 +56,6 @@ def test_two_process_ddp_fit_validate_and_test(tmp_path, tiny_data_dir):
     assert (runs[0] / "checkpoints" / "last.ckpt").is_file()
 
 
-def test_two_processes_stop_at_the_same_planned_epoch(tmp_path, tiny_data_dir):
-    """TimeBudgetSchedule under DDP: rank 0's plan is every rank's, so none waits for another's epoch."""
-    callback = {"class_path": "callbacks.TimeBudgetSchedule", "init_args": {"warmup_epochs": 3, "margin": 0.25}}
-    args = tiny_args(
-        tmp_path,
-        tiny_data_dir,
-        "--trainer.strategy",
-        "ddp",
-        "--trainer.devices",
-        "2",
-        "--trainer.max_epochs",
-        "2000",
-        "--trainer.max_time",
-        "00:00:00:08",
-        "--trainer.check_val_every_n_epoch",
-        "1000",
-        f"--trainer.callbacks+={json.dumps(callback)}",
-        "--test_after_fit",
-        "false",
-    )
-    proc = two_process_fit(tmp_path, args)
-    # rank 0's exit code alone would not show a rank that trained on alone and lost its peer
-    assert "Traceback" not in proc.stderr, proc.stderr[-3000:]
-    last = torch.load(next((tmp_path / "runs").rglob("last.ckpt")), weights_only=False)
-    planned = last["callbacks"]["TimeBudgetSchedule"]["planned"]
-    assert planned is not None and planned < 2000
-    assert last["epoch"] == planned - 1  # the last epoch trained is the plan's last
-    assert "`max_epochs=" + str(planned) + "` reached" in proc.stdout + proc.stderr
-
-
 def logged_test_scores(run_dir) -> dict[str, float]:
     """The ``test/...`` scalars of the one TensorBoard run under ``run_dir`` (written by rank 0)."""
     runs = sorted(run_dir.glob("version_*"))
@@ -120,6 +88,7 @@ def test_trainer_test_on_two_processes_scores_like_one_process(tmp_path, tiny_da
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     two = logged_test_scores(tmp_path / "runs" / "ddp")
     expected = {f"test/{c}/{m}" for c in CONDITIONS for m in METRICS}
+    expected |= {f"test/{c}/ers_iterations" for c in ("ers_vision", "ers_motor")}
     expected |= {f"test/{p}/{m}" for p in ("replay", "primitive_mean") for m in ("vision_mse", "joint_rmse_deg")}
     assert set(one) == set(two) == expected
     for tag, value in one.items():

@@ -415,7 +415,7 @@ def test_trainer_test_scores_pool_over_batches_like_one_batch(tmp_path):
     settings = {"test_steps": 8, "window": 3, "iterations": 2}
     whole = tiny_test_metrics(three_test_sequences_datamodule(tmp_path / "a", None), **settings)
     split = tiny_test_metrics(three_test_sequences_datamodule(tmp_path / "b", 2), **settings)
-    assert whole.keys() == split.keys() and len(whole) == 20  # 4 conditions x 4 metrics + 2 yardsticks x 2
+    assert whole.keys() == split.keys() and len(whole) == 22  # 4 x 4 metrics, 2 ers_iterations, 2 x 2 yardsticks
     for key, value in whole.items():
         assert split[key] == pytest.approx(value, rel=1e-5, abs=1e-7), key
     # the batches' own scores differ, and their plain mean is not the pooled score

@@ -29,13 +29,20 @@ follow its planned trajectory (linearly interpolated between frames). Both robot
 move by ``mj_step`` through their PD servos, so the learner's recorded elbow angles
 lag the demonstrator by the observation delay plus its servo response.
 
-ERS test sequences. Each concatenates ``test_segments`` training primitives through
+ERS sequences. Each concatenates ``test_segments`` training primitives through
 the home posture, with a smooth random time warp (``time_jitter``, steps) of every
 segment's demonstrator trajectory, simulated as one continuous physics run; then
 Gaussian noise (``noise_std``, degrees) is added to the learner's recorded joints
-before encoding. By default 4 sequences of 4 segments cover all 16 primitives once
-(a seeded permutation). ``labels`` (N, L) give the primitive index (into the training
-file's order) of every step, ``gesture_labels`` (N, L) the gesture type index.
+before encoding. One *draw* of ``num_test_sequences`` sequences is made per seed: by
+default 4 sequences of 4 segments cover all 16 primitives once (a seeded permutation),
+and the seed also sets the time warps and the noise. ``labels`` (N, L) give the
+primitive index (into the training file's order) of every step, ``gesture_labels``
+(N, L) the gesture type index, ``draw`` (N,) the seed of each sequence.
+
+Splits. The training primitives do not depend on any seed. The draw of ``val_seed``
+is the *validation* split (``val_ers.npz``: ERS settings are chosen on it); the draws
+of ``test_seeds`` (other seeds: other orders, warps and noise) are the *test* split
+(``test.npz``, the draws concatenated), which is only reported.
 """
 
 from __future__ import annotations
@@ -114,6 +121,8 @@ def _cast(value: Any, type_str: str) -> Any:
         return float(value)
     if type_str.startswith("int"):
         return int(value)
+    if type_str.startswith("list[int]"):
+        return [int(v) for v in value]
     if type_str.startswith("list"):
         return [str(v) for v in value]
     return value
@@ -144,11 +153,14 @@ class PrimitiveConfig:
         demo_kp: Demonstrator elbow servo stiffness (N m / rad).
         learner_kp: Learner elbow servo stiffness (N m / rad).
         dampratio: Servo damping relative to critical damping.
-        num_test_sequences: ERS test sequences (0: no test file).
-        test_segments: Primitives concatenated in one test sequence.
-        noise_std: Std of the Gaussian noise added to the test joints (degrees).
-        time_jitter: Std of the smooth time warp of each test segment (steps).
-        seed: Seed of the test permutation, time warps and noise.
+        num_test_sequences: ERS sequences per draw, in the validation and in each test draw
+            (0: no ERS files).
+        test_segments: Primitives concatenated in one ERS sequence.
+        noise_std: Std of the Gaussian noise added to the ERS joints (degrees).
+        time_jitter: Std of the smooth time warp of each ERS segment (steps).
+        val_seed: Seed of the validation draw (permutation, time warps and noise); ``None``: no
+            validation ERS file.
+        test_seeds: Seeds of the test draws, none equal to ``val_seed``; ``[]``: no test file.
         codec_low: Lowest softmax reference angle (degrees).
         codec_high: Highest softmax reference angle (degrees).
         codec_units: Softmax units per joint (S).
@@ -178,7 +190,8 @@ class PrimitiveConfig:
     test_segments: int = 4
     noise_std: float = 2.0
     time_jitter: float = 2.0
-    seed: int = 0
+    val_seed: int | None = 0
+    test_seeds: list[int] = dataclasses.field(default_factory=lambda: [1, 2, 3])
     codec_low: float = 0.0
     codec_high: float = 120.0
     codec_units: int = 10
@@ -233,6 +246,16 @@ class PrimitiveConfig:
             raise ValueError(
                 f"need num_test_sequences >= 0 and test_segments >= 1, got {self.num_test_sequences}, "
                 f"{self.test_segments}"
+            )
+        seeds = ([] if self.val_seed is None else [self.val_seed]) + list(self.test_seeds)
+        if any(x < 0 for x in seeds):
+            raise ValueError(f"val_seed and test_seeds must be >= 0, got {self.val_seed} and {self.test_seeds}")
+        if len(set(self.test_seeds)) != len(self.test_seeds):
+            raise ValueError(f"test_seeds contains duplicates: {self.test_seeds}")
+        if self.val_seed in self.test_seeds:
+            raise ValueError(
+                f"test_seeds {self.test_seeds} contains val_seed ({self.val_seed}): the test draws must be "
+                "sequences the validation never saw"
             )
         if self.noise_std < 0 or self.time_jitter < 0:
             raise ValueError(f"noise_std and time_jitter must be >= 0, got {self.noise_std}, {self.time_jitter}")
@@ -389,17 +412,60 @@ def ers_segment_order(num_primitives: int, num_sequences: int, segments: int, rn
 class ImitationSimulator:
     """The scene, its renderer and the imitation controller.
 
+    :meth:`run` is the scripted imitation of the training data. The same control loop is
+    open for another learner policy (e.g. a network's predicted joints, ``scripts/imitate.py``):
+    :meth:`begin` an episode, then per control step k :meth:`observe` frame k and
+    :meth:`advance` the physics by one control period with the learner's elbow servo targets.
+
     Args:
         cfg: Generator settings.
+        stage_camera: Build the scene with the third-person stage camera
+            (:attr:`~datamodules.simulation.scene.SceneConfig.stage_camera`; the learner's
+            frames are the same either way).
     """
 
-    def __init__(self, cfg: PrimitiveConfig) -> None:
-        self.scene_cfg = cfg.scene_config()
+    def __init__(self, cfg: PrimitiveConfig, stage_camera: bool = False) -> None:
+        self.scene_cfg = dataclasses.replace(cfg.scene_config(), stage_camera=stage_camera)
         self.scene = TwoRobotScene(self.scene_cfg)
         self.renderer = FrameRenderer(self.scene.model, cfg.image_height, cfg.image_width)
+        self._demo_plan: np.ndarray | None = None
+        self._substeps = cfg.substeps
+
+    def begin(self, plan: np.ndarray, cfg: PrimitiveConfig) -> None:
+        """Start an episode: both robots at rest, the demonstrator at its plan's first posture.
+
+        Args:
+            plan: (L, 2) planned elbow angles in the learner's frame (degrees); the
+                demonstrator executes ``map_arms(plan)``.
+            cfg: Generator settings (mapping, home posture, control period).
+        """
+        self._demo_plan = map_arms(plan, cfg.mapping)
+        self._substeps = cfg.substeps
+        home = np.full(2, cfg.home_angle)
+        self.scene.reset(cfg.shoulder_angle, {"learner": home, "demo": self._demo_plan[0]})
+
+    def observe(self) -> np.ndarray:
+        """The learner's current frame, (H, W) float32 in [-1, 1] (the training data's preprocessing)."""
+        return self.renderer.render(self.scene.data)
+
+    def advance(self, k: int, learner_targets: np.ndarray) -> None:
+        """One control period from step k to k+1, moved by ``mj_step`` through the servos.
+
+        The learner's elbow servos hold ``learner_targets`` ([left, right], degrees) for the
+        period, while the demonstrator's targets follow its plan (linearly interpolated from
+        posture k to k+1).
+        """
+        if self._demo_plan is None:
+            raise RuntimeError("ImitationSimulator.advance before begin()")
+        scene, n_sub = self.scene, self._substeps
+        scene.set_targets("learner", "elbow", learner_targets)
+        a, b = self._demo_plan[k], self._demo_plan[k + 1]
+        for s in range(1, n_sub + 1):
+            scene.set_targets("demo", "elbow", a + (b - a) * (s / n_sub))
+            scene.step()
 
     def run(self, plan: np.ndarray, cfg: PrimitiveConfig) -> dict[str, np.ndarray]:
-        """Simulate one continuous episode.
+        """Simulate one continuous episode of the scripted imitation.
 
         Args:
             plan: (L, 2) planned elbow angles in the learner's frame (degrees); the
@@ -411,31 +477,30 @@ class ImitationSimulator:
             elbow angles, ``demo_joints`` (L, 2) the demonstrator's (its own left,
             right), both float32 degrees.
         """
-        scene, n_sub = self.scene, cfg.substeps
-        demo_plan = map_arms(plan, cfg.mapping)
+        scene = self.scene
         length = plan.shape[0]
         vision = np.empty((length, cfg.image_height, cfg.image_width), dtype=np.float32)
         joints = np.empty((length, 2), dtype=np.float32)
         demo = np.empty((length, 2), dtype=np.float32)
-        home = np.full(2, cfg.home_angle)
-        scene.reset(cfg.shoulder_angle, {"learner": home, "demo": demo_plan[0]})
+        self.begin(plan, cfg)
         for k in range(length):
-            vision[k] = self.renderer.render(scene.data)
+            vision[k] = self.observe()
             joints[k] = scene.angles("learner")
             demo[k] = scene.angles("demo")
             if k == length - 1:
                 break
             # imitation: hold the observed (mapped) demonstrator elbows as own targets
-            scene.set_targets("learner", "elbow", map_arms(demo[k], cfg.mapping))
-            a, b = demo_plan[k], demo_plan[k + 1]
-            for s in range(1, n_sub + 1):
-                scene.set_targets("demo", "elbow", a + (b - a) * (s / n_sub))
-                scene.step()
+            self.advance(k, scripted_imitation(demo[k], cfg))
         return {"vision": vision, "joints": joints, "demo_joints": demo}
 
     def close(self) -> None:
         """Free the renderer's GL context."""
         self.renderer.close()
+
+
+def scripted_imitation(demo_deg: np.ndarray, cfg: PrimitiveConfig) -> np.ndarray:
+    """The scripted learner's elbow servo targets: the observed demonstrator elbows, mapped to its own arms."""
+    return map_arms(demo_deg, cfg.mapping)
 
 
 _SIMULATOR: ImitationSimulator | None = None
@@ -489,8 +554,63 @@ def simulate_training(cfg: PrimitiveConfig) -> dict[str, np.ndarray]:
     }
 
 
-def simulate_test(cfg: PrimitiveConfig) -> dict[str, np.ndarray]:
-    """Simulate the ERS test sequences (concatenated, time-warped, with noisy joints).
+def _draw_generators(seed: int) -> tuple[np.random.Generator, ...]:
+    """A draw's random generators: segment order, time warps, joint noise (from its seed)."""
+    return tuple(np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(3))
+
+
+def test_segment_orders(cfg: PrimitiveConfig) -> np.ndarray:
+    """Primitive indices (into ``cfg.names``) of the segments of every ERS sequence, validation and test draws.
+
+    Returns:
+        (draws * num_test_sequences, test_segments) int64, the seeded permutations of :func:`simulate_draw`.
+    """
+    seeds = ([cfg.val_seed] if cfg.val_seed is not None else []) + list(cfg.test_seeds)
+    orders = [
+        ers_segment_order(len(cfg.names), cfg.num_test_sequences, cfg.test_segments, _draw_generators(seed)[0])
+        for seed in seeds
+    ]
+    return np.concatenate(orders) if orders else np.zeros((0, cfg.test_segments), dtype=np.int64)
+
+
+def sequence_plan(
+    segments: np.ndarray | list[int], cfg: PrimitiveConfig, rng: np.random.Generator, time_jitter: float | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """The demonstrator's plan of primitives performed one after the other through the home posture.
+
+    Each segment is a primitive's trajectory (``length`` steps after its home frame) under a
+    smooth random time warp (:func:`time_warp`); the sequence starts with one home frame.
+
+    Args:
+        segments: Primitive indices into ``cfg.names``.
+        cfg: Generator settings.
+        rng: Draws the time warps, one per segment in order.
+        time_jitter: Std of the time warps (steps); ``None``: ``cfg.time_jitter``.
+
+    Returns:
+        ``plan`` (1 + len(segments) * length, 2) planned elbow angles in the learner's frame
+        (degrees) and ``labels`` (same length,) the primitive index of every step (the home
+        frame belongs to the first segment).
+    """
+    prims = [Primitive.parse(n) for n in cfg.names]
+    jitter = cfg.time_jitter if time_jitter is None else float(time_jitter)
+    seg_len = cfg.length
+    labels = np.empty(1 + len(segments) * seg_len, dtype=np.int64)
+    parts = [np.full((1, 2), cfg.home_angle)]
+    labels[0] = segments[0]
+    for j, p in enumerate(segments):
+        tau = time_warp(seg_len, jitter, rng)
+        parts.append(primitive_targets(prims[p], cfg, tau[1:]))
+        labels[1 + j * seg_len : 1 + (j + 1) * seg_len] = p
+    return np.concatenate(parts), labels
+
+
+def simulate_draw(cfg: PrimitiveConfig, seed: int) -> dict[str, np.ndarray]:
+    """Simulate one draw of ERS sequences (concatenated, time-warped, with noisy joints).
+
+    Args:
+        cfg: Generator settings.
+        seed: Seed of the draw's primitive order, time warps and noise.
 
     Returns:
         Arrays of the ``test.npz`` layout (see :func:`simulate_dataset`).
@@ -498,25 +618,18 @@ def simulate_test(cfg: PrimitiveConfig) -> dict[str, np.ndarray]:
     sim = get_simulator(cfg)
     names = cfg.names
     prims = [Primitive.parse(n) for n in names]
-    seq = np.random.SeedSequence(cfg.seed)
-    rng_order, rng_warp, rng_noise = (np.random.default_rng(s) for s in seq.spawn(3))
+    rng_order, rng_warp, rng_noise = _draw_generators(seed)
     order = ers_segment_order(len(names), cfg.num_test_sequences, cfg.test_segments, rng_order)
-    seg_len = cfg.length
-    total = 1 + cfg.test_segments * seg_len
     out: dict[str, list[np.ndarray]] = {k: [] for k in ("vision", "joints", "demo_joints", "targets")}
-    labels = np.empty((len(order), total), dtype=np.int64)
-    for i, segs in enumerate(order):
-        parts = [np.full((1, 2), cfg.home_angle)]
-        labels[i, 0] = segs[0]
-        for j, p in enumerate(segs):
-            tau = time_warp(seg_len, cfg.time_jitter, rng_warp)
-            parts.append(primitive_targets(prims[p], cfg, tau[1:]))
-            labels[i, 1 + j * seg_len : 1 + (j + 1) * seg_len] = p
-        plan = np.concatenate(parts)
+    labels = []
+    for segs in order:
+        plan, seq_labels = sequence_plan(segs, cfg, rng_warp)
+        labels.append(seq_labels)
         r = sim.run(plan, cfg)
         for k in ("vision", "joints", "demo_joints"):
             out[k].append(r[k])
         out["targets"].append(plan.astype(np.float32))
+    labels = np.stack(labels)
     clean = np.stack(out["joints"])
     noisy = clean + rng_noise.normal(0.0, cfg.noise_std, size=clean.shape) if cfg.noise_std > 0 else clean
     noisy = np.clip(noisy, cfg.codec_low, cfg.codec_high).astype(np.float32)
@@ -534,7 +647,42 @@ def simulate_test(cfg: PrimitiveConfig) -> dict[str, np.ndarray]:
         "segments": order,
         "labels": labels,
         "gesture_labels": gesture_index[labels],
+        "draw": np.full(len(order), seed, dtype=np.int64),
     }
+
+
+def concatenate_draws(draws: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """Several draws of :func:`simulate_draw` as one file's arrays (``idxd`` renumbered 0..N-1)."""
+    out = {k: np.concatenate([d[k] for d in draws]) for k in draws[0]}
+    out["idxd"] = np.arange(out["vision"].shape[0], dtype=np.int64)
+    return out
+
+
+def simulate_validation(cfg: PrimitiveConfig) -> dict[str, np.ndarray]:
+    """The validation split: the draw of ``cfg.val_seed``."""
+    if cfg.val_seed is None:
+        raise ValueError("val_seed is null: there is no validation draw to simulate")
+    return simulate_draw(cfg, cfg.val_seed)
+
+
+def simulate_test(cfg: PrimitiveConfig) -> dict[str, np.ndarray]:
+    """The test split: the draws of ``cfg.test_seeds``, concatenated in that order."""
+    if not cfg.test_seeds:
+        raise ValueError("test_seeds is empty: there is no test draw to simulate")
+    return concatenate_draws([simulate_draw(cfg, seed) for seed in cfg.test_seeds])
+
+
+SPLIT_SEEDS = {"train": lambda cfg: [], "val_ers": lambda cfg: [cfg.val_seed], "test": lambda cfg: list(cfg.test_seeds)}
+
+
+def split_files(cfg: PrimitiveConfig) -> tuple[str, ...]:
+    """The files (splits) these settings make: ``train``, then ``val_ers`` and ``test`` where asked for."""
+    ers = cfg.num_test_sequences > 0
+    return (
+        ("train",)
+        + (("val_ers",) if ers and cfg.val_seed is not None else ())
+        + (("test",) if ers and cfg.test_seeds else ())
+    )
 
 
 def _sidecar(cfg: PrimitiveConfig, split: str, arrays: dict[str, np.ndarray], seconds: float) -> dict[str, Any]:
@@ -545,7 +693,7 @@ def _sidecar(cfg: PrimitiveConfig, split: str, arrays: dict[str, np.ndarray], se
         "version": GENERATOR_VERSION,
         "split": split,
         "cache_key": cfg.cache_key(),
-        "seed": cfg.seed,
+        "seeds": SPLIT_SEEDS[split](cfg),
         "config": cfg.to_dict(),
         "primitives": cfg.names,
         "arrays": {k: [list(v.shape), str(v.dtype)] for k, v in arrays.items()},
@@ -556,10 +704,10 @@ def _sidecar(cfg: PrimitiveConfig, split: str, arrays: dict[str, np.ndarray], se
 
 
 def simulate_dataset(config: PrimitiveConfig, out_dir: str | os.PathLike) -> dict[str, Path]:
-    """Simulate the training primitives and the ERS test sequences and save them.
+    """Simulate the training primitives and the ERS validation and test draws and save them.
 
     Files (each written atomically, with a JSON sidecar holding the generator
-    settings, the seed and the cache key):
+    settings, the split's seeds and the cache key):
 
     ``train.npz``: ``vision`` (N, L, H, W) float32 in [-1, 1]; ``motor`` (N, L, 2, S)
     softmax codes of the learner's elbows; ``joints`` (N, L, 2) the learner's elbow
@@ -569,30 +717,27 @@ def simulate_dataset(config: PrimitiveConfig, out_dir: str | os.PathLike) -> dic
     ``left`` / ``right`` / ``both``; ``amplitudes`` (N, 2) peak excursions (degrees) of
     the learner's [left, right]; ``labels`` and ``gesture_labels`` (N, L).
 
-    ``test.npz`` (when ``num_test_sequences`` > 0): the same keys for the
-    concatenated sequences (``joints`` noisy, ``joints_clean`` before the noise),
+    ``val_ers.npz`` (the draw of ``val_seed``) and ``test.npz`` (the draws of
+    ``test_seeds``, concatenated), when ``num_test_sequences`` > 0: the same keys for
+    the concatenated sequences (``joints`` noisy, ``joints_clean`` before the noise),
     ``segments`` (N, test_segments) primitive indices, ``labels`` (N, L) the primitive
-    index of every step, ``gesture_labels`` (N, L) indices into :data:`GESTURES`.
+    index of every step, ``gesture_labels`` (N, L) indices into :data:`GESTURES`,
+    ``draw`` (N,) the seed of each sequence's draw.
 
     Args:
         config: Generator settings.
         out_dir: Output folder (created if missing).
 
     Returns:
-        ``{"train": path, "test": path}`` (``"test"`` only when test sequences are made).
+        split -> path, for the splits of :func:`split_files`.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    make = {"train": simulate_training, "val_ers": simulate_validation, "test": simulate_test}
     paths: dict[str, Path] = {}
-    t0 = time.perf_counter()
-    train = simulate_training(config)
-    paths["train"] = save_sequences(
-        out_dir / "train.npz", sidecar=_sidecar(config, "train", train, time.perf_counter() - t0), **train
-    )
-    if config.num_test_sequences > 0:
+    for split in split_files(config):
         t0 = time.perf_counter()
-        test = simulate_test(config)
-        paths["test"] = save_sequences(
-            out_dir / "test.npz", sidecar=_sidecar(config, "test", test, time.perf_counter() - t0), **test
-        )
+        arrays = make[split](config)
+        side = _sidecar(config, split, arrays, time.perf_counter() - t0)
+        paths[split] = save_sequences(out_dir / f"{split}.npz", sidecar=side, **arrays)
     return paths
