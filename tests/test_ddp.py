@@ -66,12 +66,12 @@ def logged_test_scores(run_dir) -> dict[str, float]:
 
 
 def test_trainer_test_on_two_processes_scores_like_one_process(tmp_path, tiny_data_dir):
-    """trainer.test over 2 DDP processes on 3 test sequences (the sampler repeats one to fill the 2nd shard):
-    every score equals the one-process score of the same checkpoint, to float rounding."""
+    """trainer.test over 2 DDP processes on an odd number of test sequences (the sampler repeats one to fill
+    the 2nd share): every score equals the one-process score of the same checkpoint, to float rounding."""
     data = ["--data.init_args.num_test_sequences", "3", "--model.init_args.ers", "{window: 4, iterations: 4}"]
     fit = tiny_args(tmp_path, tiny_data_dir, "--trainer.max_epochs", "1", "--test_after_fit", "false", *data)
     cli = load_script("fit").main(fit)
-    assert len(cli.datamodule.test_dataloader().dataset) == 3
+    assert len(cli.datamodule.test_dataloader().dataset) % 2 == 1  # the 2 processes' shares are uneven
     ckpt = str(next((tmp_path / "runs" / "tiny").rglob("last.ckpt")))
     test = tiny_args(tmp_path, tiny_data_dir, *data, "--ckpt_path", ckpt)
     one = {k: float(v) for k, v in load_script("test").main(test).items()}  # one process, in this one
