@@ -20,10 +20,11 @@ from pvmdnn.evaluation import (
     CONDITIONS,
     RecognitionTarget,
     ers_subspace,
-    experiment2_scores,
+    experiment2_sums,
     outside_inference_mode,
     recognition_targets,
-    replay_scores,
+    replay_sums,
+    scores_from_sums,
 )
 from pvmdnn.network import (
     FAST_LAYERS,
@@ -313,6 +314,7 @@ class PVMDNNModule(L.LightningModule):
         self.recognition_layers = layers
         self._recognition: dict[str, RecognitionTarget] | None = None
         self._subspace: StateSubspace | None = None  # for ers.subspace, from the training sequences at test start
+        self._test_rows: list[tuple[int, dict[str, dict[str, float]]]] = []  # per test sequence, this process's
 
     @classmethod
     def from_datamodule(cls, datamodule: Any, **kwargs: Any) -> PVMDNNModule:
@@ -620,6 +622,45 @@ class PVMDNNModule(L.LightningModule):
             subspace = ers_subspace(self.network, train, config)
         return recognition, subspace
 
+    def ers_sums(
+        self,
+        batch: dict[str, Tensor],
+        config: ERSConfig | None = None,
+        recognition: dict[str, RecognitionTarget] | None = None,
+        subspace: StateSubspace | None = None,
+        conditions: list[str] | None = None,
+        steps: int | None = None,
+        progress=None,
+    ) -> dict[str, dict[str, Tensor]]:
+        """Experiment 2 on ``batch`` as per-sequence sums (:func:`~pvmdnn.evaluation.experiment2_sums`).
+
+        Args:
+            batch: ERS sequences: ``vision`` (B, L, H, W), ``motor`` (B, L, D, S), ``joints`` (B, L, D),
+                ``labels`` (B, L).
+            config: ERS settings (default: the model's ``ers_config``).
+            recognition, subspace: From :meth:`ers_references` (with the same ``config``).
+            conditions: Default: ``test_conditions``.
+            steps: ERS time steps per sequence (default: ``test_steps``).
+            progress: Passed to :meth:`~pvmdnn.ers.ErrorRegression.run`.
+
+        Returns:
+            condition -> sum -> (B,) tensor (:func:`~pvmdnn.evaluation.condition_sums`).
+        """
+        batch = outside_inference_mode(batch, self.device)
+        with torch.inference_mode(False):
+            sums, _ = experiment2_sums(
+                self.network,
+                self.codec,
+                batch,
+                self.ers_config if config is None else config,
+                recognition,
+                self.test_conditions if conditions is None else conditions,
+                self.test_steps if steps is None else steps,
+                progress,
+                subspace=subspace,
+            )
+        return sums
+
     def ers_scores(
         self,
         batch: dict[str, Tensor],
@@ -632,36 +673,15 @@ class PVMDNNModule(L.LightningModule):
     ) -> dict[str, dict[str, float]]:
         """Experiment 2 on ``batch`` as ``trainer.test`` scores it (:func:`~pvmdnn.evaluation.experiment2_scores`).
 
-        Args:
-            batch: ERS sequences: ``vision`` (B, L, H, W), ``motor`` (B, L, D, S), ``joints`` (B, L, D),
-                ``labels`` (B, L).
-            config: ERS settings (default: the model's ``ers_config``).
-            recognition, subspace: From :meth:`ers_references` (with the same ``config``).
-            conditions: Default: ``test_conditions``.
-            steps: ERS time steps per sequence (default: ``test_steps``).
-            progress: Passed to :meth:`~pvmdnn.ers.ErrorRegression.run`.
-
-        Returns:
-            condition -> metric -> value.
+        Arguments as for :meth:`ers_sums`. Returns condition -> metric -> value, pooled over the batch.
         """
-        batch = outside_inference_mode(batch, self.device)
-        with torch.inference_mode(False):
-            scores, _ = experiment2_scores(
-                self.network,
-                self.codec,
-                batch,
-                self.ers_config if config is None else config,
-                recognition,
-                self.test_conditions if conditions is None else conditions,
-                self.test_steps if steps is None else steps,
-                progress,
-                subspace=subspace,
-            )
-        return scores
+        sums = self.ers_sums(batch, config, recognition, subspace, conditions, steps, progress)
+        return {c: scores_from_sums(s) for c, s in sums.items()}
 
     def on_test_start(self) -> None:
         self._unlabelled_logged = False
         self._replay_train = None
+        self._test_rows = []
         dm = getattr(self.trainer, "datamodule", None)
         if dm is None or not hasattr(dm, "training_batch"):
             self._recognition, self._subspace = self.ers_references(None, None)
@@ -673,28 +693,68 @@ class PVMDNNModule(L.LightningModule):
     def test_step(self, batch: dict[str, Tensor], batch_idx: int) -> None:
         """Experiment 2: ERS (visual / proprioceptive PE) and sensory entrainment on the test split.
 
-        Logs ``test/<condition>/{vision_mse, joint_rmse_deg, recognition_acc, gesture_type_acc}`` (and
-        ``ers_iterations``, the mean Adam updates per step, for the ERS conditions; the two recognition scores
-        only where every step carries its primitive's label: an unlabelled test file gets one log line saying so),
-        and, where every step carries its primitive's label, the yardsticks of :func:`replay_scores`
-        as ``test/replay/...`` and ``test/primitive_mean/...``. Runs with gradients even under
-        Lightning's inference mode (inputs are cloned out of it).
+        Keeps the per-sequence sums of the scores (:func:`~pvmdnn.evaluation.condition_sums`) of the
+        batch's sequences; :meth:`on_test_epoch_end` pools them over every batch and process. Runs with
+        gradients even under Lightning's inference mode (inputs are cloned out of it).
         """
         batch = outside_inference_mode(batch)
-        scores = self.ers_scores(batch, recognition=self._recognition, subspace=self._subspace)
-        labelled = bool((batch["labels"] >= 0).all())
-        if self._replay_train is not None and labelled:
-            scores.update(replay_scores(self._replay_train, batch, self.test_steps))
-        if not labelled and not getattr(self, "_unlabelled_logged", False):
+        sums = self.ers_sums(batch, recognition=self._recognition, subspace=self._subspace)
+        if not bool((batch["labels"] >= 0).all()) and not self._unlabelled_logged:
             self._unlabelled_logged = True
             rank_zero_info(
                 "trainer.test: the test sequences have no 'labels' (the primitive of every step), so recognition "
                 "is not scored; vision_mse and joint_rmse_deg only"
             )
         bs = batch["vision"].shape[0]
-        for condition, metrics in scores.items():
-            for name, value in metrics.items():
-                self.log(f"test/{condition}/{name}", value, batch_size=bs, sync_dist=True)
+        if "index" in batch:
+            index = [int(i) for i in batch["index"]]
+        elif self.trainer.world_size > 1:
+            raise ValueError(
+                "trainer.test under DDP needs each test sequence's dataset position in batch['index'] "
+                "(datamodules.SequenceDataset gives it) to leave out the distributed sampler's padding repeats"
+            )
+        else:
+            index = list(range(len(self._test_rows), len(self._test_rows) + bs))
+        rows = [{c: {k: float(v[b]) for k, v in part.items()} for c, part in sums.items()} for b in range(bs)]
+        labelled = (batch["labels"] >= 0).all(1)  # (B,): the yardsticks need every step's primitive
+        if self._replay_train is not None and bool(labelled.any()):
+            keep = labelled.nonzero().squeeze(1)  # (B',)
+            replay = replay_sums(self._replay_train, {k: v[keep] for k, v in batch.items()}, self.test_steps)
+            for j, b in enumerate(keep.tolist()):
+                rows[b] |= {name: {k: float(v[j]) for k, v in part.items()} for name, part in replay.items()}
+        self._test_rows += list(zip(index, rows))
+
+    def on_test_epoch_end(self) -> None:
+        """Logs ``test/<condition>/{vision_mse, joint_rmse_deg, recognition_acc, gesture_type_acc}`` (and
+        ``ers_iterations``, the mean Adam updates per step, for the ERS conditions), and,
+        where every step of a test sequence carries its primitive's label, the yardsticks of
+        :func:`~pvmdnn.evaluation.replay_sums` (over those sequences only) as ``test/replay/...`` and
+        ``test/primitive_mean/...``.
+
+        The scores pool over every test sequence once (:func:`~pvmdnn.evaluation.scores_from_sums`), whatever
+        batches and processes the sequences were split into: under DDP every process gathers every
+        process's per-sequence sums and drops the repeats with which the distributed sampler pads the
+        last shard, so the scores equal those of one process.
+        """
+        rows = self._test_rows
+        if self.trainer.world_size > 1 and torch.distributed.is_available() and torch.distributed.is_initialized():
+            gathered: list[list] = [None] * torch.distributed.get_world_size()
+            torch.distributed.all_gather_object(gathered, rows)
+            rows = [r for part in gathered for r in part]
+        unique: dict[int, dict[str, dict[str, float]]] = {}
+        for index, row in sorted(rows, key=lambda r: r[0]):
+            unique.setdefault(index, row)  # a padding repeat of a sequence counts once
+        totals: dict[str, dict[str, float]] = {}
+        for row in unique.values():  # added in dataset order, so any sharding adds alike
+            for condition, sums in row.items():
+                into = totals.setdefault(condition, {})
+                for key, value in sums.items():
+                    into[key] = into.get(key, 0.0) + value
+        for condition, sums in totals.items():
+            for name, value in scores_from_sums(sums).items():
+                # every process holds the same value: "max" keeps it exact (a mean of the copies need not)
+                self.log(f"test/{condition}/{name}", value, sync_dist=True, reduce_fx="max")
+        self._test_rows = []
 
     def on_before_optimizer_step(self, optimizer: torch.optim.Optimizer) -> None:
         for name, p in self.named_parameters():
