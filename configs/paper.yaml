@@ -5,7 +5,7 @@ trainer:
   max_epochs: 40000
   accelerator: auto
   devices: 1
-  inference_mode: false          # ERS in trainer.test needs gradients
+  inference_mode: false          # optional: ERS in trainer.test leaves inference mode by itself
   log_every_n_steps: 1
   check_val_every_n_epoch: 500
   logger:

@@ -10,7 +10,7 @@ trainer:
   max_time: "00:00:20:00"        # stop after 20 minutes whatever the epoch (days:hours:minutes:seconds)
   accelerator: auto
   devices: 1
-  inference_mode: false          # ERS in trainer.test needs gradients
+  inference_mode: false          # optional: ERS in trainer.test leaves inference mode by itself
   log_every_n_steps: 1
   check_val_every_n_epoch: 50
   logger:

@@ -53,6 +53,10 @@ class SequenceDataModule(L.LightningDataModule):
     ``num_sequences``, ``codec_kwargs``) are read from the training file and linked
     into the model by ``scripts/fit.py``.
 
+    ``setup("fit")`` loads and checks every file the run will read, the test file too when one is
+    configured (unless ``validate_test_on_fit`` is ``False``; ``scripts/fit.py`` sets it to the
+    run's ``test_after_fit``), so a missing or mis-sized file fails before the first training step.
+
     Args:
         train_path: Training sequences (one learned initial state each).
         val_path: Validation sequences; defaults to the training file (generation checks).
@@ -88,6 +92,7 @@ class SequenceDataModule(L.LightningDataModule):
         self._train: SequenceData | None = None
         self._val: SequenceData | None = None
         self._test: SequenceData | None = None
+        self.validate_test_on_fit = True
 
     # ----------------------------------------------------------------- sizes
     def _paths(self) -> None:
@@ -145,6 +150,8 @@ class SequenceDataModule(L.LightningDataModule):
         _ = self.train_data
         if stage in (None, "fit", "validate"):
             self._val = self._load_like_train(self.val_path) if self.val_path else self._train
+        if stage == "fit" and self.validate_test_on_fit and self.test_path is not None:
+            self._test = self._load_like_train(self.test_path)  # fail now, not after training
         if stage in (None, "test"):
             if self.test_path is None:
                 raise ValueError("data.test_path is not set: trainer.test needs ERS test sequences")

@@ -21,6 +21,7 @@ from pvmdnn.recognition import (
     build_reference,
     gesture_accuracy,
     nearest_labels,
+    scored_mask,
     segment_accuracy,
     segment_index,
     segment_offsets,
@@ -337,6 +338,25 @@ def recognition_scores(
         "recognition_acc": segment_accuracy(pred, labels, skip=skip),
         "gesture_type_acc": gesture_accuracy(pred, labels, target.gesture_of, skip=skip),
     }
+
+
+def recognition_nan_reason(labels: Tensor, target: RecognitionTarget | None, skip: int, steps: int) -> str | None:
+    """Why :func:`recognition_scores` gives NaN on these test sequences, in one line; ``None`` where it does not.
+
+    Args:
+        labels: True primitive label of every step, (B, L) (-1 where unknown).
+        target: The recognition reference (``None``: no training sequences to compare with).
+        skip: Steps left out at the start of every segment (the window W).
+        steps: ERS time steps scored per sequence.
+    """
+    labels = labels[:, :steps]
+    if target is None:
+        return "no training sequences to recognise the primitives against"
+    if not bool((labels >= 0).all()):
+        return "the test sequences carry no per-step primitive labels"
+    if not bool(scored_mask(labels, skip).any()):
+        return f"segments shorter than the window: every segment of the {steps} scored steps is at most W = {skip} long"
+    return None
 
 
 def training_frame_of(labels: Tensor) -> Tensor:

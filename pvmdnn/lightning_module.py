@@ -21,6 +21,7 @@ from pvmdnn.evaluation import (
     ers_subspace,
     experiment2_scores,
     outside_inference_mode,
+    recognition_nan_reason,
     recognition_targets,
     replay_scores,
 )
@@ -163,6 +164,11 @@ class PVMDNNModule(L.LightningModule):
         motor_weight: w_P of the training loss (the paper: 1). E_V sums 3072 pixels per step and E_P
             20 softmax units, so with w_P = 1 the vision error dominates every shared weight,
             including the P pathway's through the P_S → V_S lateral kernel.
+        vision_bias_from_data: Start the bias of the visual output layer at atanh of the training
+            frames' mean pixel (when a fit starts from scratch), so that the first prediction is the
+            mean grey level. From the zero start (the paper) Adam's first steps move every weight of
+            the output kernel the same way and drive the prediction into tanh's flat tail: black
+            frames, on which E_V's gradient nearly vanishes for hundreds of steps. Default: off.
     """
 
     def __init__(
@@ -194,6 +200,7 @@ class PVMDNNModule(L.LightningModule):
         aid_pathways: str | dict[str, str] = "both",
         slow_state_penalty: float = 0.0,
         lr_scales: dict[str, float] | None = None,
+        vision_bias_from_data: bool = False,
     ) -> None:
         super().__init__()
         if image_log_every_n_epochs < 1:
@@ -548,7 +555,18 @@ class PVMDNNModule(L.LightningModule):
         self.log("val/E_V", e_v, batch_size=bs, sync_dist=True)
         self.log("val/E_P", e_p, batch_size=bs, sync_dist=True)
 
+    def on_fit_start(self) -> None:
+        if not self.hparams.get("vision_bias_from_data") or self.global_step > 0 or self.trainer.ckpt_path:
+            return
+        dm = getattr(self.trainer, "datamodule", None)
+        if dm is None or not hasattr(dm, "training_batch"):
+            raise RuntimeError("model.vision_bias_from_data needs a datamodule with training_batch()")
+        mean = dm.training_batch()["vision"].double().mean().clamp(-0.99, 0.99)  # v̄ over every pixel and step
+        with torch.no_grad():
+            self.network.visual.b_out.fill_(float(torch.atanh(mean)))
+
     def on_test_start(self) -> None:
+        self.nan_reasons: dict[str, str] = {}  # metric -> why it is NaN (reported once per test run)
         self._recognition = None
         self._replay_train = None
         self._subspace = None
@@ -577,23 +595,53 @@ class PVMDNNModule(L.LightningModule):
         Lightning's inference mode (inputs are cloned out of it).
         """
         batch = outside_inference_mode(batch)
-        with torch.inference_mode(False):
-            scores, _ = experiment2_scores(
-                self.network,
-                self.codec,
-                batch,
-                self.ers_config,
-                self._recognition,
-                self.test_conditions,
-                self.test_steps,
-                subspace=self._subspace,
-            )
+        length = batch["vision"].shape[1] - 1
+        steps = length if self.test_steps is None else min(self.test_steps, length)
+        bar = self._ers_progress_bar(batch_idx, steps)
+        try:
+            with torch.inference_mode(False):
+                scores, _ = experiment2_scores(
+                    self.network,
+                    self.codec,
+                    batch,
+                    self.ers_config,
+                    self._recognition,
+                    self.test_conditions,
+                    self.test_steps,
+                    progress=(lambda t, total, err: bar.update(1)) if bar is not None else None,
+                    subspace=self._subspace,
+                )
+        finally:
+            if bar is not None:
+                bar.close()
+        self._explain_nan(scores, batch["labels"], steps)
         if self._replay_train is not None and bool((batch["labels"] >= 0).all()):
             scores.update(replay_scores(self._replay_train, batch, self.test_steps))
         bs = batch["vision"].shape[0]
         for condition, metrics in scores.items():
             for name, value in metrics.items():
                 self.log(f"test/{condition}/{name}", value, batch_size=bs, sync_dist=True)
+
+    def _ers_progress_bar(self, batch_idx: int, steps: int):
+        """A tqdm bar over the ERS time steps of a test batch, where the trainer shows progress bars."""
+        trainer = self._trainer
+        if trainer is None or trainer.progress_bar_callback is None or not trainer.is_global_zero:
+            return None
+        from tqdm.auto import tqdm
+
+        return tqdm(total=steps, desc=f"ERS, test batch {batch_idx}", unit="step", leave=False, dynamic_ncols=True)
+
+    def _explain_nan(self, scores: dict[str, dict[str, float]], labels: Tensor, steps: int) -> None:
+        """Say once, in one line, why a recognition score is NaN (e.g. segments shorter than the window)."""
+        for condition, metrics in scores.items():
+            for name in ("recognition_acc", "gesture_type_acc"):
+                value = metrics.get(name)
+                if value is None or value == value or name in self.nan_reasons:
+                    continue
+                target = self._recognition.get(condition) if isinstance(self._recognition, dict) else None
+                reason = recognition_nan_reason(labels, target, self.ers_config.window, steps)
+                self.nan_reasons[name] = reason or "no step could be scored"
+                self.print(f"test/*/{name} is nan: {self.nan_reasons[name]}")
 
     def on_before_optimizer_step(self, optimizer: torch.optim.Optimizer) -> None:
         for name, p in self.named_parameters():

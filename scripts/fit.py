@@ -1,23 +1,15 @@
-"""Train P-VMDNN: ``python scripts/fit.py --config configs/quick.yaml [--config more.yaml] [--key value]``."""
+"""Train P-VMDNN (``pvmdnn-fit``): ``python scripts/fit.py --config configs/demo.yaml``.
 
-from __future__ import annotations
+The program lives in :mod:`pvmdnn.commands.fit`; this file runs it from a checkout.
+"""
 
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's package, installed or not
 
-from pvmdnn.cli import PVMDNNCLI  # noqa: E402
-
-
-def main(args: list[str] | None = None) -> PVMDNNCLI:
-    cli = PVMDNNCLI(args=args)
-    cli.trainer.fit(cli.model, datamodule=cli.datamodule, ckpt_path=cli.config.get("ckpt_path"))
-    if cli.config.get("test_after_fit") and cli.datamodule.test_path is not None:
-        best = cli.trainer.checkpoint_callback.best_model_path if cli.trainer.checkpoint_callback else ""
-        cli.trainer.test(cli.model, datamodule=cli.datamodule, ckpt_path=best or None)  # the first ModelCheckpoint
-    return cli
-
+from pvmdnn.commands.fit import *  # noqa: E402, F403
+from pvmdnn.commands.fit import main, run  # noqa: E402, F401
 
 if __name__ == "__main__":
-    main()
+    run()

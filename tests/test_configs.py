@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 from conftest import ROOT
 
-from pvmdnn.cli import PVMDNNCLI
+from pvmdnn.cli import PVMDNNCLI, ArgumentsError
 
 CONFIGS = sorted((ROOT / "configs").glob("*.yaml"))
 
@@ -19,7 +19,7 @@ class ParseOnlyCLI(PVMDNNCLI):
 
 def test_configs_exist():
     names = {p.name for p in CONFIGS}
-    assert {"tiny.yaml", "quick.yaml", "quick_dec16.yaml", "paper.yaml", "ddp.yaml"} <= names
+    assert {"demo.yaml", "tiny.yaml", "quick.yaml", "quick_dec16.yaml", "paper.yaml", "ddp.yaml"} <= names
 
 
 def parse(*names: str):
@@ -134,13 +134,11 @@ def test_config_parses(path):
     cfg = cli.config
     assert cfg.model.class_path.endswith("PVMDNNModule")
     assert cfg.data.class_path.startswith("datamodules.")
-    assert cfg.trainer.inference_mode is False, "ERS in trainer.test needs inference_mode: false"
 
 
-def test_a_bad_value_is_refused_with_the_key_named(capsys):
-    with pytest.raises(SystemExit):
+def test_a_bad_value_is_refused_with_the_key_named():
+    with pytest.raises(ArgumentsError, match="max_epochs"):
         ParseOnlyCLI(args=["--config", str(ROOT / "configs" / "tiny.yaml"), "--trainer.max_epochs", "many"])
-    assert "max_epochs" in capsys.readouterr().err
 
 
 def test_the_1200_epoch_overlay_restores_the_earlier_schedule():

@@ -58,6 +58,7 @@ from datamodules.simulation.scene import (
     SceneConfig,
     TwoRobotScene,
     build_scene_xml,
+    import_mujoco,
 )
 from pvmdnn.codec import SoftmaxCodec
 
@@ -538,7 +539,7 @@ def simulate_test(cfg: PrimitiveConfig) -> dict[str, np.ndarray]:
 
 
 def _sidecar(cfg: PrimitiveConfig, split: str, arrays: dict[str, np.ndarray], seconds: float) -> dict[str, Any]:
-    import mujoco
+    mujoco = import_mujoco()
 
     return {
         "generator": "datamodules.simulation.primitives",

@@ -22,8 +22,8 @@ tessellation: with software GL (llvmpipe) a frame then takes about 0.4 ms.
 
 ``MUJOCO_GL`` defaults to ``egl`` (headless); set it before importing this module
 to override (e.g. ``osmesa``). MuJoCo picks its GL backend when ``mujoco`` is first
-imported, so import this module (or set ``MUJOCO_GL``) before anything imports
-``mujoco``. Create one :class:`FrameRenderer` per process and do
+imported (here: on first use, see :func:`import_mujoco`), so set ``MUJOCO_GL`` before
+anything imports ``mujoco``. Create one :class:`FrameRenderer` per process and do
 not fork after creating it (the GL context does not survive a fork).
 """
 
@@ -34,9 +34,44 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from dataclasses import dataclass  # noqa: E402
+from types import ModuleType  # noqa: E402
+from typing import Any  # noqa: E402
 
-import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
+
+GL_BACKENDS = ("egl", "osmesa", "glfw")
+
+
+class RendererError(ValueError):
+    """MuJoCo cannot render here: ``MUJOCO_GL`` names no backend it knows."""
+
+
+def import_mujoco() -> ModuleType:
+    """``import mujoco``, with an invalid ``MUJOCO_GL`` reported as such (:class:`RendererError`).
+
+    MuJoCo is imported on first use only (:data:`mujoco` below), so that loading cached data needs
+    no renderer: a run whose primitives are already simulated starts whatever ``MUJOCO_GL`` says.
+    """
+    try:
+        import mujoco
+    except RuntimeError as e:
+        if "MUJOCO_GL" not in str(e):
+            raise
+        raise RendererError(
+            f"MUJOCO_GL={os.environ.get('MUJOCO_GL', '')!r} is not a MuJoCo rendering backend; simulating the "
+            f"primitives needs one of {', '.join(GL_BACKENDS)} (MUJOCO_GL=egl renders headless)"
+        ) from None
+    return mujoco
+
+
+class _LazyMujoco:
+    """Stands in for the ``mujoco`` module until an attribute is first read."""
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(import_mujoco(), name)
+
+
+mujoco = _LazyMujoco()
 
 ROBOTS = ("learner", "demo")
 SIDES = ("left", "right")

@@ -1,0 +1,3 @@
+"""The command-line programs (``pvmdnn-fit``, ``pvmdnn-test``, ``pvmdnn-ers``, ``pvmdnn-simulate``,
+``pvmdnn-report``; ``scripts/*.py`` in a checkout). Each module has ``main(argv)``, which raises on
+bad input, and ``run()``, the console entry point that reports such errors on one line."""
