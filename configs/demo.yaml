@@ -24,14 +24,14 @@ trainer:
         monitor: train/epoch_loss
         mode: min
         save_top_k: 1
-        every_n_epochs: 1
+        every_n_epochs: 5
         save_on_train_epoch_end: true
         filename: "best-{epoch}"
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
-      init_args:                 # last.ckpt after every epoch (resume with --ckpt_path last)
+      init_args:                 # last.ckpt every 10 epochs (resume with --ckpt_path last)
         filename: last
         save_top_k: 1
-        every_n_epochs: 1
+        every_n_epochs: 10
         save_on_train_epoch_end: true
         enable_version_counter: false
     - class_path: callbacks.GenerationCheck      # Experiment 1: val/gen/* and the generated frames
@@ -53,8 +53,8 @@ model:
     optimizer:
       class_path: torch.optim.Adam
       init_args:
-        lr: 0.005
-    lr_scheduler:                # cosine from 0.005 down to 0.0005 at the last epoch
+        lr: 0.01
+    lr_scheduler:                # cosine from 0.01 down to 0.0005 at the last epoch
       class_path: torch.optim.lr_scheduler.CosineAnnealingLR
       init_args: {T_max: 500, eta_min: 0.0005}
     vision_bias_from_data: true  # the first frames predicted are the mean grey, not black
@@ -62,7 +62,7 @@ model:
     teacher_forcing: 0.5         # inputs half target, half prediction at first...
     teacher_forcing_epochs: 200  # ...pure closed loop from 2/5 of the schedule on
     image_log_every_n_epochs: 25
-    ers: {window: 5, iterations: 5, lr: 0.1}   # cheap ERS for trainer.test
+    ers: {window: 5, iterations: 4, lr: 0.1}   # cheap ERS for trainer.test
     test_steps: null             # every step of the test sequence
 data:
   class_path: datamodules.PrimitivesDataModule
@@ -78,7 +78,8 @@ data:
     primitives: [L-full-half, R-none-full, B-full-full, B-half-half]
     image_height: 24
     image_width: 32
-    num_test_sequences: 1        # one ERS test sequence of 3 primitives
-    test_segments: 3
+    num_test_sequences: 1        # one ERS test sequence of 2 primitives
+    test_segments: 2
     batch_size: 2                # two Adam steps an epoch
+    isolate_renderer: false      # simulate in this process: no child to start (no DataLoader workers fork)
 test_after_fit: true

@@ -7,7 +7,7 @@ import math
 from pathlib import Path
 
 import pytest
-from conftest import load_script, tiny_args
+from conftest import ROOT, load_script, tiny_args
 from PIL import Image
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -211,15 +211,16 @@ def test_help_of_test_and_ers_shows_their_own_keys(capsys):
     assert "--traceback" in out  # the epilog says how to see the full traceback
 
 
-def test_ckpt_path_best_and_last_resolve_in_the_run_folder(run_dir):
+def test_ckpt_path_best_and_last_resolve_in_the_run_folder(run_dir, tmp_path):
     best = next((run_dir / "checkpoints").glob("best-*.ckpt"))
     base = ["--config", str(run_dir / "config.yaml"), "--model.init_args.test_conditions", "[entrain_vision]"]
     by_name = load_script("test").main([*base, "--ckpt_path", "best"])
     by_path = load_script("test").main([*base, "--ckpt_path", str(best)])
     assert by_name == by_path
     assert set(load_script("test").main([*base, "--ckpt_path", "last"])) == set(by_name)
-    with pytest.raises(FileNotFoundError, match="no best"):
-        load_script("test").main(["--config", str(run_dir.parent / "nowhere.yaml"), "--ckpt_path", "best"])
+    elsewhere = ["--config", str(ROOT / "configs" / "tiny.yaml"), "--trainer.logger.init_args.save_dir", str(tmp_path)]
+    with pytest.raises(FileNotFoundError, match=r"--ckpt_path best: no best\*\.ckpt in .*configs/checkpoints"):
+        load_script("test").main([*elsewhere, "--ckpt_path", "best"])
 
 
 def test_test_script_writes_no_new_version_folder(run_dir):
