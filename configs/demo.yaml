@@ -3,7 +3,7 @@
 seed_everything: 0
 trainer:
   max_epochs: 500                # the schedule's length; TimeBudgetSchedule shrinks it to what fits max_time
-  max_time: "00:00:01:45"        # stop training after 1 minute 45 seconds (trainer.test follows)
+  max_time: "00:00:02:15"        # stop training after 2 minutes 15 seconds (trainer.test follows)
   accelerator: cpu
   devices: 1
   log_every_n_steps: 1
@@ -58,9 +58,9 @@ model:
       class_path: torch.optim.lr_scheduler.CosineAnnealingLR
       init_args: {T_max: 500, eta_min: 0.0005}
     vision_bias_from_data: true  # the first frames predicted are the mean grey, not black
-    motor_weight: 50.0           # w_P: E_P has 20 units a step against E_V's 768 pixels
+    motor_weight: 20.0           # w_P: E_P has 20 units a step against E_V's 768 pixels
     teacher_forcing: 0.5         # inputs half target, half prediction at first...
-    teacher_forcing_epochs: 200  # ...pure closed loop from 2/5 of the schedule on
+    teacher_forcing_epochs: 100  # ...pure closed loop from 1/5 of the schedule on
     image_log_every_n_epochs: 25
     ers: {window: 5, iterations: 4, lr: 0.1}   # cheap ERS for trainer.test
     test_steps: null             # every step of the test sequence

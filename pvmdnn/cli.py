@@ -115,7 +115,7 @@ def short_argument_error(message: object) -> str:
         return one_line(message)
     path = ".".join(keys)
     out = f"{path}: {detail}" if path else detail
-    if given and "Got value" not in detail and not given.startswith("NestedArg"):
+    if given and "Got value" not in detail and not given.startswith(("NestedArg", "Namespace(")):
         out += f" (got {given})"
     return out
 

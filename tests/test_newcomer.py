@@ -128,3 +128,19 @@ def test_an_invalid_mujoco_gl_is_named_and_cached_data_need_no_renderer(tmp_path
     cached = run_simulate(tmp_path / "data", tmp_path / "pictures", "bogus")
     assert cached.returncode == 0, cached.stderr[-2000:]
     assert "cache valid, reused" in cached.stdout
+
+
+def test_a_class_that_refuses_its_arguments_is_one_line(tmp_path, capsys):
+    from pvmdnn.cli import run_script
+
+    with pytest.raises(SystemExit) as exit_info:
+        run_script(load_script("simulate").main, ["--config", str(ROOT / "configs" / "tiny.yaml"), "--length", "-3"])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: length (-3) leaves a waving window")
+    args = ["--config", str(ROOT / "configs" / "tiny.yaml"), "--data.init_args.length", "-3"]
+    args += ["--ckpt_path", str(ROOT / "setup.cfg")]  # a file: the checkpoint is loaded only later
+    with pytest.raises(SystemExit):
+        run_script(load_script("test").main, args)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("error: length (-3) leaves a waving window") and "Namespace(" not in err[-1]
