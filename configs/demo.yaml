@@ -1,5 +1,5 @@
-# The first thing to try: 4 primitives at 24x32 pixels, trained in under 2 minutes on a laptop CPU;
-# the generated frames show the arms. `python scripts/fit.py --config configs/demo.yaml`
+# The first thing to try: 4 primitives at 24x32 pixels, under 3 minutes on 2 CPU cores with trainer.test;
+# the generated frames show the arms (docs/getting_started.md). `pvmdnn-fit --config configs/demo.yaml`
 seed_everything: 0
 trainer:
   max_epochs: 500                # the schedule's length; TimeBudgetSchedule shrinks it to what fits max_time
