@@ -144,3 +144,14 @@ def test_a_class_that_refuses_its_arguments_is_one_line(tmp_path, capsys):
         run_script(load_script("test").main, args)
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("error: length (-3) leaves a waving window") and "Namespace(" not in err[-1]
+
+
+def test_pvmdnn_traceback_shows_the_whole_story(monkeypatch, capsys):
+    from pvmdnn.cli import run_script
+
+    monkeypatch.setenv("PVMDNN_TRACEBACK", "1")
+    with pytest.raises(SystemExit) as exit_info:
+        run_script(load_script("simulate").main, ["--config", str(ROOT / "configs" / "tiny.yaml"), "--length", "-3"])
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and "Traceback (most recent call last)" in err
+    assert err.strip().splitlines()[-1].startswith("error: length (-3)")
