@@ -2,8 +2,8 @@
 # the generated frames show the arms (docs/getting_started.md). `pvmdnn-fit --config configs/demo.yaml`
 seed_everything: 0
 trainer:
-  max_epochs: 500                # the schedule's length; TimeBudgetSchedule shrinks it to what fits max_time
-  max_time: "00:00:02:15"        # stop training after 2 minutes 15 seconds (trainer.test follows)
+  max_epochs: 240                # the schedule is written in epochs: about a minute of training on 2 CPU cores
+  max_time: "00:00:10:00"        # a safety stop only: ScheduleCutWarning says so loudly if it cuts training short
   accelerator: cpu
   devices: 1
   log_every_n_steps: 1
@@ -17,8 +17,7 @@ trainer:
     - class_path: pvmdnn.checkpointing.AtomicCheckpointIO   # a kill while saving never breaks last.ckpt
   callbacks:
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor   # lr-Adam in TensorBoard
-    - class_path: callbacks.TimeBudgetSchedule   # the cosine, β's ramp and max_epochs scaled to fit max_time
-      init_args: {warmup_epochs: 5, margin: 0.05}
+    - class_path: callbacks.ScheduleCutWarning   # warns if max_time ends training before max_epochs
     - class_path: callbacks.ClosedLoopCheckpoint   # best-<epoch>.ckpt: the lowest closed-loop training loss
       init_args:
         monitor: train/epoch_loss
@@ -56,11 +55,11 @@ model:
         lr: 0.01
     lr_scheduler:                # cosine from 0.01 down to 0.0005 at the last epoch
       class_path: torch.optim.lr_scheduler.CosineAnnealingLR
-      init_args: {T_max: 500, eta_min: 0.0005}
+      init_args: {T_max: 240, eta_min: 0.0005}
     vision_bias_from_data: true  # the first frames predicted are the mean grey, not black
     motor_weight: 20.0           # w_P: E_P has 20 units a step against E_V's 768 pixels
     teacher_forcing: 0.5         # inputs half target, half prediction at first...
-    teacher_forcing_epochs: 100  # ...pure closed loop from 1/5 of the schedule on
+    teacher_forcing_epochs: 48   # ...pure closed loop from 1/5 of the schedule on
     image_log_every_n_epochs: 25
     ers: {window: 5, iterations: 4, lr: 0.1}   # cheap ERS for trainer.test
     test_steps: null             # every step of the test sequence

@@ -23,6 +23,7 @@ from pvmdnn.network import (
     VisualPathway,
     prediction_errors,
 )
+from pvmdnn.online_ers import OnlineEntrainment, OnlineERS, OnlineStep
 
 # name -> module of the attributes imported on first access (they import Lightning)
 _LAZY = {
@@ -39,6 +40,9 @@ _LAZY = {
 
 __all__ = [
     "MODES",
+    "OnlineERS",
+    "OnlineEntrainment",
+    "OnlineStep",
     "PVMDNN",
     "ERSConfig",
     "ERSResult",

@@ -1,7 +1,7 @@
 """Run one ERS condition on one sequence and draw the paper's Fig. 3 / Fig. 4 analogues.
 
     pvmdnn-ers --config RUN/config.yaml --ckpt_path best [--condition ers_vision] [--sequence 0]
-        [--npz my.npz] [--window W] [--iterations N] [--lr LR] [--layers ...] [--subspace VS:32]
+        [--split test|val] [--npz my.npz] [--window W] [--iterations N] [--lr LR] [--layers ...] [--subspace VS:32]
         [--steps N] [--out DIR] [LightningCLI overrides]
 
 ERS runs with the run's own settings, ``model.init_args.ers`` of its config (the ones
@@ -137,7 +137,8 @@ def parse(argv: list[str] | None) -> tuple[argparse.Namespace, list[str]]:
     )
     p.add_argument("--condition", default="ers_vision", choices=list(CONDITIONS))
     p.add_argument("--sequence", type=int, default=0, help="index of the sequence in the file (default: 0)")
-    p.add_argument("--npz", default=None, help="an .npz in the core layout (default: the ERS test set)")
+    p.add_argument("--npz", default=None, help="an .npz in the core layout (default: the split's file)")
+    p.add_argument("--split", default="test", choices=("test", "val"), help="the ERS test or validation split")
     p.add_argument(
         "--steps", type=int, default=None, help="ERS time steps (default: the run's model.init_args.test_steps)"
     )
@@ -159,8 +160,7 @@ def main(argv: list[str] | None = None) -> dict:
         data = load_sequences(opts.npz, dm.image_size, dm.num_joints, dm.softmax_units)
     else:
         dm.prepare_data()
-        dm.setup("test")
-        data = dm._test
+        data = dm.split_data(opts.split)
     if not 0 <= opts.sequence < data.num_sequences:
         raise UsageError(f"--sequence {opts.sequence}: {data.path} has {data.num_sequences} sequences")
     config = ers_config_from(model.ers_config, opts)  # before the weights: a bad flag fails at once

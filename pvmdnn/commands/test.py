@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 
 from pvmdnn.cli import PVMDNNCLI, run_script
-from pvmdnn.evaluation import METRICS
+from pvmdnn.evaluation import ERS_METRICS, METRICS
 
 
 def format_table(metrics: dict[str, float], notes: dict[str, str] | None = None) -> str:
@@ -25,11 +25,12 @@ def format_table(metrics: dict[str, float], notes: dict[str, str] | None = None)
         parts = key.split("/")
         if len(parts) == 3 and parts[0] == "test":
             rows.setdefault(parts[1], {})[parts[2]] = float(value)
-    header = f"{'condition':<16}" + "".join(f"{m:>18}" for m in METRICS)
+    columns = (*METRICS, *ERS_METRICS)  # ers_iterations: ERS conditions only
+    header = f"{'condition':<16}" + "".join(f"{m:>18}" for m in columns)
     lines = [header, "-" * len(header)]
     for condition, values in rows.items():
         lines.append(
-            f"{condition:<16}" + "".join(f"{values[m]:>18.4f}" if m in values else f"{'-':>18}" for m in METRICS)
+            f"{condition:<16}" + "".join(f"{values[m]:>18.4f}" if m in values else f"{'-':>18}" for m in columns)
         )
     for metric in METRICS:
         if any(math.isnan(v[metric]) for v in rows.values() if metric in v):
