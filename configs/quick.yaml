@@ -6,7 +6,7 @@ trainer:
   max_time: "00:02:00:00"        # a safety stop only: ScheduleCutWarning says so loudly if it cuts training short
   accelerator: auto
   devices: 1
-  inference_mode: false          # ERS runs with gradients
+  inference_mode: false          # optional: ERS in trainer.test leaves inference mode by itself
   log_every_n_steps: 1
   check_val_every_n_epoch: 50
   logger:

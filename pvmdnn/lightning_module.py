@@ -22,6 +22,7 @@ from pvmdnn.evaluation import (
     ers_subspace,
     experiment2_sums,
     outside_inference_mode,
+    recognition_nan_reason,
     recognition_targets,
     replay_sums,
     scores_from_sums,
@@ -173,6 +174,11 @@ class PVMDNNModule(L.LightningModule):
             factor. Applies to the training and validation losses (and their logged E_V, E_P); ERS sums.
         lateral_timing: ``"paper"`` (the default: P_S^t reads V_S^t, V_S^t reads P_S^{t-1}) or ``"previous"``
             (both read the other slow layer at t-1, as the authors' release does); see :class:`~pvmdnn.network.PVMDNN`.
+        vision_bias_from_data: Start the bias of the visual output layer at atanh of the training
+            frames' mean pixel (when a fit starts from scratch), so that the first prediction is the
+            mean grey level. From the zero start (the paper) Adam's first steps move every weight of
+            the output kernel the same way and drive the prediction into tanh's flat tail: black
+            frames, on which E_V's gradient nearly vanishes for hundreds of steps. Default: off.
     """
 
     def __init__(
@@ -206,6 +212,7 @@ class PVMDNNModule(L.LightningModule):
         lr_scales: dict[str, float] | None = None,
         loss_reduction: str = "sum",
         lateral_timing: str = "paper",
+        vision_bias_from_data: bool = False,
     ) -> None:
         super().__init__()
         if loss_reduction not in LOSS_REDUCTIONS:
@@ -678,8 +685,19 @@ class PVMDNNModule(L.LightningModule):
         sums = self.ers_sums(batch, config, recognition, subspace, conditions, steps, progress)
         return {c: scores_from_sums(s) for c, s in sums.items()}
 
+    def on_fit_start(self) -> None:
+        if not self.hparams.get("vision_bias_from_data") or self.global_step > 0 or self.trainer.ckpt_path:
+            return
+        dm = getattr(self.trainer, "datamodule", None)
+        if dm is None or not hasattr(dm, "training_batch"):
+            raise RuntimeError("model.vision_bias_from_data needs a datamodule with training_batch()")
+        mean = dm.training_batch()["vision"].double().mean().clamp(-0.99, 0.99)  # v̄ over every pixel and step
+        with torch.no_grad():
+            self.network.visual.b_out.fill_(float(torch.atanh(mean)))
+
     def on_test_start(self) -> None:
         self._unlabelled_logged = False
+        self.nan_reasons: dict[str, str] = {}  # metric -> why it is NaN (reported once per test run)
         self._replay_train = None
         self._test_rows = []
         dm = getattr(self.trainer, "datamodule", None)
@@ -698,7 +716,20 @@ class PVMDNNModule(L.LightningModule):
         gradients even under Lightning's inference mode (inputs are cloned out of it).
         """
         batch = outside_inference_mode(batch)
-        sums = self.ers_sums(batch, recognition=self._recognition, subspace=self._subspace)
+        length = batch["vision"].shape[1] - 1
+        steps = length if self.test_steps is None else min(self.test_steps, length)
+        bar = self._ers_progress_bar(batch_idx, steps)
+        try:
+            sums = self.ers_sums(
+                batch,
+                recognition=self._recognition,
+                subspace=self._subspace,
+                progress=(lambda t, total, err: bar.update(1)) if bar is not None else None,
+            )
+        finally:
+            if bar is not None:
+                bar.close()
+        self._explain_nan({c: scores_from_sums(s) for c, s in sums.items()}, batch["labels"], steps)
         if not bool((batch["labels"] >= 0).all()) and not self._unlabelled_logged:
             self._unlabelled_logged = True
             rank_zero_info(
@@ -755,6 +786,27 @@ class PVMDNNModule(L.LightningModule):
                 # every process holds the same value: "max" keeps it exact (a mean of the copies need not)
                 self.log(f"test/{condition}/{name}", value, sync_dist=True, reduce_fx="max")
         self._test_rows = []
+
+    def _ers_progress_bar(self, batch_idx: int, steps: int):
+        """A tqdm bar over the ERS time steps of a test batch, where the trainer shows progress bars."""
+        trainer = self._trainer
+        if trainer is None or trainer.progress_bar_callback is None or not trainer.is_global_zero:
+            return None
+        from tqdm.auto import tqdm
+
+        return tqdm(total=steps, desc=f"ERS, test batch {batch_idx}", unit="step", leave=False, dynamic_ncols=True)
+
+    def _explain_nan(self, scores: dict[str, dict[str, float]], labels: Tensor, steps: int) -> None:
+        """Say once, in one line, why a recognition score is NaN (e.g. segments shorter than the window)."""
+        for condition, metrics in scores.items():
+            for name in ("recognition_acc", "gesture_type_acc"):
+                value = metrics.get(name)
+                if value is None or value == value or name in self.nan_reasons:
+                    continue
+                target = self._recognition.get(condition) if isinstance(self._recognition, dict) else None
+                reason = recognition_nan_reason(labels, target, self.ers_config.window, steps)
+                self.nan_reasons[name] = reason or "no step could be scored"
+                self.print(f"test/*/{name} is nan: {self.nan_reasons[name]}")
 
     def on_before_optimizer_step(self, optimizer: torch.optim.Optimizer) -> None:
         for name, p in self.named_parameters():

@@ -25,6 +25,7 @@ EXTENSIONS = {
         "motor_weight",
         "teacher_forcing",
         "teacher_forcing_epochs",
+        "vision_bias_from_data",
         "intention_dropout",
         "pathway_reset",
         "fast_reset",

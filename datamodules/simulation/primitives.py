@@ -65,6 +65,7 @@ from datamodules.simulation.scene import (
     SceneConfig,
     TwoRobotScene,
     build_scene_xml,
+    import_mujoco,
 )
 from pvmdnn.codec import SoftmaxCodec
 
@@ -690,7 +691,7 @@ def split_files(cfg: PrimitiveConfig) -> tuple[str, ...]:
 
 
 def _sidecar(cfg: PrimitiveConfig, split: str, arrays: dict[str, np.ndarray], seconds: float) -> dict[str, Any]:
-    import mujoco
+    mujoco = import_mujoco()
 
     return {
         "generator": "datamodules.simulation.primitives",
