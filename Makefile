@@ -8,7 +8,7 @@ export MUJOCO_GL ?= egl
 # gain little from more, and on a shared 2-core machine 2 threads can run far slower than 1.
 export OMP_NUM_THREADS ?= 1
 
-.PHONY: fit test test-all lint format simulate benchmark tensorboard clean
+.PHONY: demo fit test test-all lint format simulate benchmark gpu-check tensorboard clean
 
 $(STAMP): setup.cfg pyproject.toml constraints.txt
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -16,6 +16,9 @@ $(STAMP): setup.cfg pyproject.toml constraints.txt
 	$(PY) -m pip install -q -c constraints.txt torch==2.13.0
 	$(PY) -m pip install -q -c constraints.txt -e ".[dev]"
 	touch $(STAMP)
+
+demo: $(STAMP)  ## a few minutes: a small model on 4 primitives that visibly learns, then its ERS scores
+	$(PY) scripts/fit.py --config configs/demo.yaml
 
 fit: $(STAMP)  ## train with configs/quick.yaml (CONFIG=... to change)
 	$(PY) scripts/fit.py --config $(CONFIG)
@@ -37,6 +40,9 @@ simulate: $(STAMP)  ## simulate the MuJoCo primitives and write a contact sheet 
 
 benchmark: $(STAMP)
 	$(PY) scripts/benchmark.py --out benchmarks/results.json
+
+gpu-check: $(STAMP)  ## on a CUDA machine: the equivalence tests and the benchmark on the GPU (JSON in benchmarks/gpu_check/)
+	bash benchmarks/gpu_check.sh
 
 tensorboard: $(STAMP)
 	$(VENV)/bin/tensorboard --logdir runs

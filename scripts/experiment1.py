@@ -1,0 +1,65 @@
+"""Experiment 1 of a trained run: mental simulation from the learned intentions, and where they live.
+
+    python scripts/experiment1.py --run runs/quick/version_0 [--ckpt best|last|PATH]
+
+Generates every training primitive in closed loop from its learned initial states u^0 and the home
+input, and prints the frame MSE against the mean-frame predictor's (each sequence's mean frame at every
+step), the joint RMSE, and the silhouette of the gesture types in the 2-D PCA of the learned u^0 of V_S
+and of P_S (Fig. 2c). Cheap: one generation, no ERS. The run's ``config.yaml`` names the data.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import yaml  # noqa: E402
+
+from callbacks.initial_state_pca import initial_state_pca  # noqa: E402
+from pvmdnn.cli import find_checkpoint, run_script  # noqa: E402
+from pvmdnn.evaluation import generation_scores  # noqa: E402
+from pvmdnn.lightning_module import PVMDNNModule  # noqa: E402
+
+
+def datamodule_of(config_path: Path):
+    """The DataModule a run's saved config names (``data.class_path`` / ``init_args``)."""
+    data = yaml.safe_load(config_path.read_text())["data"]
+    module, _, name = data["class_path"].rpartition(".")
+    args = dict(data.get("init_args") or {})
+    if "seed" in args:  # configs saved before the ERS validation draw was named val_seed
+        args["val_seed"] = args.pop("seed")
+    return getattr(importlib.import_module(module), name)(**args)
+
+
+def experiment1(run: Path, ckpt: str = "best") -> dict:
+    path = find_checkpoint(ckpt, [run])
+    model = PVMDNNModule.load_from_checkpoint(path, map_location="cpu")
+    dm = datamodule_of(run / "config.yaml")
+    train = dm.training_batch()
+    scores, _ = generation_scores(model.network, model.codec, train)
+    out = {"checkpoint": str(path), **scores, "vision_ratio": scores["vision_mse"] / scores["mean_frame_mse"]}
+    for layer in ("VS", "PS"):
+        states = model.network.initial_states[layer].detach()[: dm.num_sequences].flatten(1).double().numpy()
+        out[f"silhouette_{layer}"] = initial_state_pca(states, dm.sequence_info["gesture"])["silhouette"]
+    return out
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--run", type=Path, required=True, help="a training's log folder (config.yaml, checkpoints/)")
+    parser.add_argument("--ckpt", default="best", help="best, last or a checkpoint path (default: best)")
+    args = parser.parse_args(argv)
+    if not (args.run / "config.yaml").is_file():
+        raise FileNotFoundError(f"--run {args.run}: no config.yaml (expected runs/<name>/version_<k>)")
+    out = experiment1(args.run, args.ckpt)
+    print(json.dumps(out, indent=1))
+    return out
+
+
+if __name__ == "__main__":
+    run_script(main)
