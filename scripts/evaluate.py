@@ -318,6 +318,33 @@ def markdown_table(records: list[dict[str, Any]], with_run: bool = False) -> str
     return "\n".join(lines)
 
 
+#: The absolute scores behind the ratios: (condition, metric, format), entrainment beside each ERS condition.
+CONDITION_COLUMNS = (
+    ("ers_vision", "joint_rmse_deg", "{:.2f}°"),
+    ("entrain_vision", "joint_rmse_deg", "{:.2f}°"),
+    ("ers_vision", "vision_mse", "{:.4f}"),
+    ("ers_motor", "vision_mse", "{:.4f}"),
+    ("entrain_motor", "vision_mse", "{:.4f}"),
+    ("ers_motor", "joint_rmse_deg", "{:.2f}°"),
+    ("entrain_vision", "recognition_acc", "{:.2f}"),
+    ("entrain_motor", "recognition_acc", "{:.2f}"),
+)
+
+
+def conditions_table(records: list[dict[str, Any]], with_run: bool = False) -> str:
+    """One line per (run, row): the four conditions' own scores, mean (min–max) over the draws."""
+    groups: dict[tuple, list[dict[str, Any]]] = {}
+    for r in records:
+        groups.setdefault((r["run"], r["row"]), []).append(r)
+    head = (["run"] if with_run else []) + ["ERS"] + [f"{c} {m}" for c, m, _ in CONDITION_COLUMNS]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for (run, row), rs in groups.items():
+        cells = ([Path(run).as_posix()] if with_run else []) + [row]
+        cells += [spread([r["scores"][c].get(m, math.nan) for r in rs], fmt) for c, m, fmt in CONDITION_COLUMNS]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 # ---------------------------------------------------------------------- CLI
 def parse(argv: list[str] | None) -> tuple[argparse.Namespace, list[str]]:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -350,6 +377,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         out = opts.out or opts.run / "evaluation" / f"{grid}_{opts.split}.json"
     records = evaluate(runs, grid, opts.split, draws, out, opts.ckpt, rest, progress=not opts.no_progress)
     table = markdown_table(records, with_run=len(runs) > 1)
+    table += "\n\nThe scores behind the ratios:\n\n" + conditions_table(records, with_run=len(runs) > 1)
     out.with_suffix(".md").write_text(table + "\n")
     print(table)
     print(f"\nresults: {out}; table: {out.with_suffix('.md')}")
