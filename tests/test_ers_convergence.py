@@ -13,7 +13,7 @@ from test_ers import LENGTH, trained  # noqa: F401  (trained: the module's fixtu
 
 from pvmdnn.codec import SoftmaxCodec
 from pvmdnn.ers import ElementAdam, ErrorRegression, ERSConfig, StateSubspace
-from pvmdnn.evaluation import CONDITIONS, ERS_METRICS, METRICS, experiment2_scores
+from pvmdnn.evaluation import CONDITIONS, ERS_METRICS, experiment2_scores
 
 torch.set_num_threads(1)
 
@@ -267,8 +267,9 @@ def test_experiment2_reports_the_mean_iterations_of_the_ers_conditions():
         "labels": torch.zeros(2, 8, dtype=torch.long),
     }
     fixed, _ = experiment2_scores(net, codec, batch, ERSConfig(window=2, iterations=3), None, steps=6)
-    for condition in CONDITIONS:
-        assert set(METRICS) <= set(fixed[condition])
+    for condition in CONDITIONS:  # without a recognition reference recognition is not scored
+        assert {"vision_mse", "joint_rmse_deg"} <= set(fixed[condition])
+        assert not {"recognition_acc", "gesture_type_acc"} & set(fixed[condition])
         ers = CONDITIONS[condition][0] == "ers"
         assert (set(ERS_METRICS) <= set(fixed[condition])) == ers
     assert fixed["ers_vision"]["ers_iterations"] == 3.0
