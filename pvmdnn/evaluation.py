@@ -616,7 +616,8 @@ def condition_sums(
         ``vision_n`` (their number), ``joint_se`` (Σ over frames and joints of the squared angle error,
         deg^2) and ``joint_n``, ``recognition_hits`` / ``recognition_n`` and ``gesture_hits`` /
         ``gesture_n`` (correctly labelled and scored steps; 0 for a sequence with an unlabelled step, none
-        without ``target``); for ERS also ``ers_iterations_sum`` / ``ers_iterations_n`` (Adam updates
+        without ``target``) and ``labelled_sequences`` (1 where every step is labelled); for ERS also
+        ``ers_iterations_sum`` / ``ers_iterations_n`` (Adam updates
         over the time steps t >= 1, and their number).
     """
     steps = result.vision.shape[1]
@@ -645,6 +646,7 @@ def condition_sums(
     labelled = (labels >= 0).all(1)  # (B,)
     same_gesture = lookup[pred] == lookup[labels.clamp_min(0)]
     count = scored.sum(1).double()
+    sums["labelled_sequences"] = labelled.double()  # recognition is scored where at least one is labelled
     for name, hits in (("recognition", (pred == labels) & scored), ("gesture", same_gesture & scored)):
         # a sequence with an unlabelled step adds nothing: recognition pools over the labelled ones
         sums[f"{name}_hits"] = torch.where(labelled, hits.sum(1).double(), 0.0)
@@ -670,10 +672,11 @@ def scores_from_sums(sums: dict[str, Tensor | float]) -> dict[str, float]:
         out["vision_mse"] = ratio("vision_se", "vision_n")
     if "joint_se" in total:
         out["joint_rmse_deg"] = math.sqrt(ratio("joint_se", "joint_n"))
-    if "recognition_hits" in total and total["recognition_n"] != 0:  # no labelled sequence: not scored
-        out["recognition_acc"] = ratio("recognition_hits", "recognition_n")
-    if "gesture_hits" in total and total["gesture_n"] != 0:
-        out["gesture_type_acc"] = ratio("gesture_hits", "gesture_n")
+    if total.get("labelled_sequences", 1.0) > 0:  # no labelled sequence: recognition is not scored at all
+        if "recognition_hits" in total:  # NaN where labelled steps exist but none could be scored
+            out["recognition_acc"] = ratio("recognition_hits", "recognition_n")
+        if "gesture_hits" in total:
+            out["gesture_type_acc"] = ratio("gesture_hits", "gesture_n")
     if "ers_iterations_sum" in total:
         out["ers_iterations"] = ratio("ers_iterations_sum", "ers_iterations_n")
     return out

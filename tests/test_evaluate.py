@@ -94,9 +94,14 @@ def test_rows_equal_trainer_test_for_the_same_settings(first, run_dir, tmp_path,
     ratio = full["test/ers_vision/joint_rmse_deg"] / full["test/entrain_vision/joint_rmse_deg"]
     frames = full["test/ers_motor/vision_mse"] / full["test/entrain_motor/vision_mse"]
     table = out.with_suffix(".md").read_text()
-    (line,) = [x for x in table.splitlines() if x.startswith(f"| {evaluate.FULL} |")]
+    line, scores_line = [x for x in table.splitlines() if x.startswith(f"| {evaluate.FULL} |")]  # ratios, scores
     cells = [c.strip() for c in line.strip("|").split("|")]
     assert cells[1:4] == ["1", f"{ratio:.3f}", f"{frames:.3f}"]
+    cells = [c.strip() for c in scores_line.strip("|").split("|")]
+    assert cells[1:3] == [
+        f"{full['test/ers_vision/joint_rmse_deg']:.2f}°",
+        f"{full['test/entrain_vision/joint_rmse_deg']:.2f}°",
+    ]
 
 
 def test_a_resumed_evaluation_computes_only_the_missing_rows(first, run_dir, tmp_path, monkeypatch):
