@@ -17,9 +17,8 @@ trainer:
     - class_path: pvmdnn.checkpointing.AtomicCheckpointIO   # a kill while saving never breaks last.ckpt
   callbacks:
     - class_path: callbacks.ClosedLoopCheckpoint   # a ModelCheckpoint ranking only epochs with teacher forcing off
-      init_args:                 # the best epoch: best-<epoch>.ckpt (trainer.test after fit scores it)
-        monitor: train/epoch_loss   # the paper validates on its training primitives: this is that loss, over
-                                    # the epoch's batches (the last batch's train/loss ranked until December 17)
+      init_args:                 # best-<epoch>.ckpt: trainer.test after fit scores it
+        monitor: train/epoch_loss   # the paper validates on its training primitives: this is that loss
         mode: min
         save_top_k: 1
         every_n_epochs: 1
