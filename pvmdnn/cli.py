@@ -159,6 +159,19 @@ class ArgumentParser(argparse.ArgumentParser):
         raise ArgumentsError(message)
 
 
+def upgrade_run_config(config: dict) -> bool:
+    """Rename, in place, the keys a run's saved ``config.yaml`` of an earlier version spells differently.
+
+    ``data.init_args.seed`` (the ERS sequences' seed) is now ``val_seed`` (the validation draw). Returns
+    whether anything was renamed.
+    """
+    init = (config.get("data") or {}).get("init_args") or {}
+    if "seed" not in init:
+        return False
+    init["val_seed"] = init.pop("seed")
+    return True
+
+
 def find_checkpoint(which: str, folders: Sequence[str | Path]) -> Path:
     """A checkpoint file: ``which`` itself, or ``best`` / ``last`` found in a run's ``checkpoints/``.
 

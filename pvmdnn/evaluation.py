@@ -704,7 +704,7 @@ def experiment2_sums(
         batch: ``vision`` (B, L, H, W), ``motor`` (B, L, D, S), ``joints`` (B, L, D), ``labels`` (B, L).
         config: ERS settings (W, iterations, lr, ...).
         target: Recognition reference, or one per condition (:func:`recognition_targets`); ``None``
-            skips recognition (NaN scores).
+            skips recognition (no recognition sums).
         conditions: A subset of :data:`CONDITIONS`.
         steps: ERS time steps per sequence (default: all but the last frame).
         progress: Passed to :meth:`ErrorRegression.run`.

@@ -730,7 +730,8 @@ class PVMDNNModule(L.LightningModule):
             if bar is not None:
                 bar.close()
         self._explain_nan({c: scores_from_sums(s) for c, s in sums.items()}, batch["labels"], steps)
-        if not bool((batch["labels"] >= 0).all()) and not self._unlabelled_logged:
+        labelled = (batch["labels"] >= 0).all(1)  # (B,): recognition and the yardsticks need every step's primitive
+        if not bool(labelled.all()) and not self._unlabelled_logged:
             self._unlabelled_logged = True
             rank_zero_info(
                 "trainer.test: the test sequences have no 'labels' (the primitive of every step), so recognition "
@@ -747,7 +748,6 @@ class PVMDNNModule(L.LightningModule):
         else:
             index = list(range(len(self._test_rows), len(self._test_rows) + bs))
         rows = [{c: {k: float(v[b]) for k, v in part.items()} for c, part in sums.items()} for b in range(bs)]
-        labelled = (batch["labels"] >= 0).all(1)  # (B,): the yardsticks need every step's primitive
         if self._replay_train is not None and bool(labelled.any()):
             keep = labelled.nonzero().squeeze(1)  # (B',)
             replay = replay_sums(self._replay_train, {k: v[keep] for k, v in batch.items()}, self.test_steps)

@@ -41,7 +41,7 @@ from tqdm import tqdm  # noqa: E402
 from datamodules.sequence_datamodule import draws_of  # noqa: E402
 from datamodules.sequences import write_json_atomic  # noqa: E402
 from pvmdnn.checkpointing import load_weights  # noqa: E402
-from pvmdnn.cli import PVMDNNCLI  # noqa: E402
+from pvmdnn.cli import PVMDNNCLI, upgrade_run_config  # noqa: E402
 from pvmdnn.ers import ERSConfig  # noqa: E402
 from pvmdnn.evaluation import CONDITIONS  # noqa: E402
 from pvmdnn.network import SLOW_LAYERS  # noqa: E402
@@ -126,10 +126,8 @@ def run_config(run_dir: Path) -> Path:
     if not path.is_file():
         raise SystemExit(f"--run {run_dir}: no config.yaml (expected a training's log folder runs/<name>/version_<k>)")
     cfg = yaml.safe_load(path.read_text())
-    init = (cfg.get("data") or {}).get("init_args") or {}
-    if "seed" not in init:
+    if not upgrade_run_config(cfg):
         return path
-    init["val_seed"] = init.pop("seed")
     fixed = Path(tempfile.mkdtemp(prefix="evaluate_")) / "config.yaml"
     fixed.write_text(yaml.safe_dump(cfg, sort_keys=False))
     return fixed

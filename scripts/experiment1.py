@@ -21,18 +21,18 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import yaml  # noqa: E402
 
 from callbacks.initial_state_pca import initial_state_pca  # noqa: E402
-from pvmdnn.cli import find_checkpoint, run_script  # noqa: E402
+from pvmdnn.cli import find_checkpoint, run_script, upgrade_run_config  # noqa: E402
 from pvmdnn.evaluation import generation_scores  # noqa: E402
 from pvmdnn.lightning_module import PVMDNNModule  # noqa: E402
 
 
 def datamodule_of(config_path: Path):
     """The DataModule a run's saved config names (``data.class_path`` / ``init_args``)."""
-    data = yaml.safe_load(config_path.read_text())["data"]
+    config = yaml.safe_load(config_path.read_text())
+    upgrade_run_config(config)
+    data = config["data"]
     module, _, name = data["class_path"].rpartition(".")
     args = dict(data.get("init_args") or {})
-    if "seed" in args:  # configs saved before the ERS validation draw was named val_seed
-        args["val_seed"] = args.pop("seed")
     return getattr(importlib.import_module(module), name)(**args)
 
 
