@@ -95,7 +95,22 @@ def compare_grid(model) -> dict[str, Row]:
 #: Grid name -> rows (or a function of the model giving them).
 GRIDS: dict[str, dict[str, Row] | Callable[[Any], dict[str, Row]]] = {
     "ablation": ablation_grid,
-    "iterations": {f"W = 30, {n} iterations": {"window": 30, "iterations": n} for n in (10, 20, 50)},
+    # trainer.test's time against its scores at the paper's window: fixed iterations and the convergence test
+    # (ers.stop_improvement over ers.stop_patience = 5 updates, at most 50), cheapest rows first
+    "iterations": {
+        "W = 30, 10 iterations": {"window": 30, "iterations": 10},
+        "W = 30, ≤ 50, stop at 5 %": {"window": 30, "iterations": 50, "stop_improvement": 0.05},
+        "W = 30, ≤ 50, stop at 1 %": {"window": 30, "iterations": 50, "stop_improvement": 0.01},
+        "W = 30, 20 iterations": {"window": 30, "iterations": 20},
+        "W = 30, 50 iterations": {"window": 30, "iterations": 50},
+    },
+    # cheaper settings than the run's own ERS, at its window and iteration cap (to choose a default on val)
+    "convergence": {
+        FULL: {},
+        "run's ERS, stop at 5 %": {"stop_improvement": 0.05},
+        "run's ERS, stop at 2 %": {"stop_improvement": 0.02},
+        "run's ERS, half the iterations": {"iterations_scale": 0.5},
+    },
 }
 
 
@@ -105,6 +120,8 @@ def row_settings(model, row: Row) -> tuple[ERSConfig, list[str] | dict[str, list
     base = row.pop("base", "run")
     layers = row.pop(RECOGNITION, None)
     run = model.ers_config
+    if "iterations_scale" in row:
+        row["iterations"] = max(1, round(run.iterations * row.pop("iterations_scale")))
     if base == "paper":
         config = ERSConfig(**{k: getattr(run, k) for k in SHARED})
         layers = list(SLOW_LAYERS) if layers is None else layers
@@ -279,6 +296,8 @@ COLUMNS = (
     ("recognition (joints)", lambda r: r["scores"]["ers_motor"]["recognition_acc"], "{:.2f}"),
     ("gesture (vision)", lambda r: r["scores"]["ers_vision"]["gesture_type_acc"], "{:.2f}"),
     ("gesture (joints)", lambda r: r["scores"]["ers_motor"]["gesture_type_acc"], "{:.2f}"),
+    ("updates per step (vision)", lambda r: r["scores"]["ers_vision"].get("ers_iterations", math.nan), "{:.1f}"),
+    ("updates per step (joints)", lambda r: r["scores"]["ers_motor"].get("ers_iterations", math.nan), "{:.1f}"),
     ("test time (s)", lambda r: r["seconds"], "{:.0f}"),
 )
 
