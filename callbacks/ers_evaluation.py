@@ -8,6 +8,7 @@ import lightning as L
 import torch
 
 from callbacks._common import check_period, due, whole_set
+from pvmdnn import scoring
 from pvmdnn.ers import ERSConfig
 from pvmdnn.evaluation import CONDITIONS
 
@@ -17,7 +18,7 @@ class ERSEvaluation(L.Callback):
 
     Runs the model's ``ers_config`` (its layers, start layers, subspaces, intentions, proposals) and
     its ``recognition_layers`` through the code of ``trainer.test``
-    (:meth:`~pvmdnn.lightning_module.PVMDNNModule.ers_scores`), on the DataModule's ERS validation
+    (:func:`~pvmdnn.scoring.ers_scores`), on the DataModule's ERS validation
     split (``val_ers_dataloader``), never on the test split. ``window``, ``iterations`` and ``lr``, when
     given, replace the model's (cheaper settings for a check during training); the rest is the model's.
 
@@ -75,8 +76,13 @@ class ERSEvaluation(L.Callback):
         val = {k: v[: self.num_sequences] for k, v in val.items()}
         config = self.config_for(pl_module)
         with torch.inference_mode(False):
-            recognition, subspace = pl_module.ers_references(dm.training_batch(), dm.sequence_info["gesture"], config)
-            scores = pl_module.ers_scores(val, config, recognition, subspace, self.conditions, self.steps)
+            net, layers = pl_module.network, pl_module.recognition_layers
+            steps = pl_module.test_steps if self.steps is None else self.steps
+            train, gestures = dm.training_batch(), dm.sequence_info["gesture"]
+            recognition, subspace = scoring.ers_references(net, train, gestures, config, layers, pl_module.device)
+            scores = scoring.ers_scores(
+                net, pl_module.codec, val, config, self.conditions, steps, recognition, subspace
+            )
         for condition, metrics in scores.items():
             for name, value in metrics.items():
                 pl_module.log(f"val/ers/{condition}/{name}", value, batch_size=self.num_sequences, sync_dist=True)

@@ -49,3 +49,33 @@ def load_weights(model: torch.nn.Module, path: str | os.PathLike) -> dict[str, A
     except RuntimeError as e:
         raise ValueError(f"{path} does not fit the model: {e}") from e
     return checkpoint
+
+
+SIZE_KEYS = ("image_size", "num_joints", "softmax_units", "num_sequences", "visual", "proprio")
+
+
+def _norm(value: Any) -> Any:
+    """Comparable form of a size hyperparameter (dataclasses, tuples and lists alike)."""
+    if hasattr(value, "__dataclass_fields__"):
+        return {k: _norm(getattr(value, k)) for k in value.__dataclass_fields__}
+    if isinstance(value, dict):
+        return {k: _norm(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_norm(v) for v in value]
+    return value
+
+
+def size_differences(checkpoint: dict[str, Any], hparams: Any, state_dict: dict[str, torch.Tensor]) -> list[str]:
+    """What makes ``checkpoint`` unfit for a model of ``hparams`` and ``state_dict``: one line per size
+    hyper-parameter (:data:`SIZE_KEYS`) or tensor shape that differs."""
+    saved = checkpoint.get("hyper_parameters", {})
+    diffs = [
+        f"{k}: checkpoint {saved[k]!r}, this model {hparams[k]!r}"
+        for k in SIZE_KEYS
+        if k in saved and k in hparams and _norm(saved[k]) != _norm(hparams[k])
+    ]
+    return diffs + [
+        f"{k}: checkpoint shape {tuple(v.shape)}, this model {tuple(state_dict[k].shape)}"
+        for k, v in checkpoint.get("state_dict", {}).items()
+        if k in state_dict and state_dict[k].shape != v.shape
+    ]

@@ -159,17 +159,32 @@ class ArgumentParser(argparse.ArgumentParser):
         raise ArgumentsError(message)
 
 
-def upgrade_run_config(config: dict) -> bool:
-    """Rename, in place, the keys a run's saved ``config.yaml`` of an earlier version spells differently.
+def upgrade_run_config(config: dict, where: str = "the run's config.yaml") -> bool:
+    """Rename or drop, in place, the keys a run's saved ``config.yaml`` of an earlier version spells differently.
 
-    ``data.init_args.seed`` (the ERS sequences' seed) is now ``val_seed`` (the validation draw). Returns
-    whether anything was renamed.
+    ``data.init_args.seed`` (the ERS sequences' seed) is now ``val_seed`` (the validation draw); the removed
+    training aids ``model.init_args.fast_reset`` and ``sequence_chain`` are dropped where they are 0
+    (:func:`pvmdnn.aids.drop_removed_aids`).
+
+    Args:
+        config: The parsed ``config.yaml``.
+        where: The file, for the error.
+
+    Returns:
+        Whether anything was changed.
+
+    Raises:
+        ValueError: A removed aid is on (non-zero): this version cannot reproduce the run's training.
     """
+    from pvmdnn.aids import drop_removed_aids
+
+    model = (config.get("model") or {}).get("init_args") or {}
+    changed = drop_removed_aids(model, where)
     init = (config.get("data") or {}).get("init_args") or {}
-    if "seed" not in init:
-        return False
-    init["val_seed"] = init.pop("seed")
-    return True
+    if "seed" in init:
+        init["val_seed"] = init.pop("seed")
+        changed = True
+    return changed
 
 
 def find_checkpoint(which: str, folders: Sequence[str | Path]) -> Path:

@@ -298,6 +298,23 @@ class PVMDNN(nn.Module):
         """u^0 of the training sequences ``index`` (B,), layer -> (B, *shape)."""
         return {k: p[index] for k, p in self.initial_states.items()}
 
+    def check_batch(self, batch: dict[str, Tensor]) -> None:
+        """A ValueError unless ``batch`` has ``vision`` (B, L, H, W), ``motor`` (B, L, D, S) of this network's
+        sizes and ``idxd`` (B,) indices of its learned initial states."""
+        v, m, idx = batch["vision"], batch["motor"], batch["idxd"]
+        if v.dim() != 4 or tuple(v.shape[2:]) != self.image_size:
+            raise ValueError(
+                f"batch 'vision' must be (B, L, {self.image_size[0]}, {self.image_size[1]}), got {tuple(v.shape)}"
+            )
+        want = (self.num_joints, self.softmax_units)
+        if m.dim() != 4 or tuple(m.shape[2:]) != want:
+            raise ValueError(f"batch 'motor' must be (B, L, {want[0]}, {want[1]}), got {tuple(m.shape)}")
+        if int(idx.max()) >= self.num_sequences:
+            raise ValueError(
+                f"batch 'idxd' holds sequence index {int(idx.max())} but the model has "
+                f"{self.num_sequences} learned initial states"
+            )
+
     def neutral_initial_internal(self, batch_size: int) -> dict[str, Tensor]:
         """Neutral u^0 = 0 for ``batch_size`` sequences."""
         ref = self.visual.b_f
@@ -502,63 +519,6 @@ class PVMDNN(nn.Module):
             internal={k: torch.cat([x, second.internal[k]], 1) for k, x in first.internal.items()},
             final=second.final,
         )
-
-    def rollout_chained(
-        self,
-        initial: State | dict[str, Tensor],
-        following: State | dict[str, Tensor],
-        vision: Tensor,
-        motor: Tensor,
-        seam: int,
-        keep: dict[str, Tensor],
-        record: tuple[str, ...] | str = (),
-        teacher_forcing: float = 0.0,
-    ) -> Rollout:
-        """A closed-loop rollout over two sequences joined at step ``seam``, one pathway re-initialised there.
-
-        ``vision`` / ``motor`` hold the joined frames: the first sequence's 0..t_s (t_s = ``seam``), then the
-        second's from its frame 1 on (both start and end at the home posture, as the primitives do, so
-        frame t_s is the home frame of both). Steps 0..t_s-1 run from ``initial``. At t_s every layer whose
-        ``keep`` (B, 1, ...) is 0 takes the state of ``following`` (the second sequence's u^0, activations
-        tanh(u^0) as for any initial state), and the modality that pathway predicts (vision for V_S, motor
-        for P_S) is fed frame t_s of the data, as a sequence's first step is; the layers kept carry on
-        from the first sequence, fed their own prediction of frame t_s. Steps t_s..T-1 (T = frames - 1)
-        continue in closed loop; gradients flow through both parts. So the pathway carried over must switch to
-        the second primitive through the lateral kernels, as the unobserved pathway must at a primitive
-        change of an ERS test sequence.
-
-        Args:
-            initial: u^0 (or a :class:`State`) of the first sequences, layer -> (B, *shape).
-            following: u^0 (or a :class:`State`) of the sequences joined on.
-            vision: Joined frames (B, T + 1, H, W); only frames 0 and t_s are read unless ``teacher_forcing`` > 0.
-            motor: Joined softmax codes (B, T + 1, D, S).
-            seam: t_s, 1 <= t_s < T.
-            keep: layer -> 0/1 multiplier (B, 1, ...); missing layers are kept.
-            record: As in :meth:`rollout`.
-            teacher_forcing: β, as in :meth:`rollout`.
-        """
-        steps = vision.shape[1] - 1
-        if not 1 <= seam < steps:
-            raise ValueError(f"seam must be in [1, {steps - 1}] for {steps + 1} joined frames, got {seam}")
-        beta = float(teacher_forcing)
-        first = self.rollout(initial, seam, "closed", vision, motor, record, teacher_forcing=beta)
-        nxt = following if isinstance(following, State) else State.from_internal(following)
-
-        def joined(x: Tensor, y: Tensor, m: Tensor) -> Tensor:
-            return x * m + y * (1.0 - m)
-
-        u = {k: joined(x, nxt.u[k], keep[k]) if k in keep else x for k, x in first.final.u.items()}
-        v = {k: joined(x, nxt.v[k], keep[k]) if k in keep else x for k, x in first.final.v.items()}
-        v_in, m_in = first.vision[:, -1], first.motor[:, -1]  # predictions of frame t_s: (B, H, W), (B, D, S)
-        if beta > 0:
-            v_in = (1.0 - beta) * v_in + beta * vision[:, seam]
-            m_in = (1.0 - beta) * m_in + beta * motor[:, seam]
-        # a re-initialised pathway starts from the data's frame t_s, as a sequence does at t = 0
-        if "VS" in keep:
-            v_in = joined(v_in, vision[:, seam], keep["VS"].reshape(-1, 1, 1))
-        if "PS" in keep:
-            m_in = joined(m_in, motor[:, seam], keep["PS"].reshape(-1, 1, 1))
-        return self._continue(first, State(u, v), v_in, m_in, steps, vision, motor, record, beta)
 
     def imagine(
         self,

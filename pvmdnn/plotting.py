@@ -164,3 +164,21 @@ def representation_pca_figure(
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     return fig
+
+
+def log_target_vs_predicted(writer, stage: str, batch: dict, rollout, codec, step: int, n: int = 4) -> None:
+    """The frame grid and joint figure of the first ``n`` sequences, targets against predictions, to TensorBoard.
+
+    Args:
+        writer: A ``SummaryWriter`` (``add_image``, ``add_figure``).
+        stage: Tag prefix, e.g. ``"train"``.
+        batch: ``vision`` (B, L, H, W) and ``joints`` (B, L, D) of the sequences.
+        rollout: Their closed-loop predictions of frames 1..L-1 (:class:`~pvmdnn.states.Rollout`).
+        codec: Decodes the predicted softmax codes to angles (:class:`~pvmdnn.codec.SoftmaxCodec`).
+        step: The global step.
+        n: Sequences shown.
+    """
+    target = batch["vision"][:n, 1:]  # (n, L-1, H, W)
+    writer.add_image(f"{stage}/frames_target_vs_predicted", frame_grid(target, rollout.vision[:n]), step)
+    fig = joint_figure(batch["joints"][:n, 1:], codec.decode(rollout.motor[:n]))
+    writer.add_figure(f"{stage}/joints_target_vs_predicted", fig, step)

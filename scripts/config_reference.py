@@ -28,9 +28,7 @@ EXTENSIONS = {
         "vision_bias_from_data",
         "intention_dropout",
         "pathway_reset",
-        "fast_reset",
         "pathway_swap",
-        "sequence_chain",
         "aid_pathways",
         "slow_state_penalty",
         "lr_scales",
@@ -102,8 +100,12 @@ def show(value: object) -> str:
     return "`" + text.replace("|", "\\|") + "`"
 
 
-def rows_of(cls: type, prefix: str, group: str | None, linked: set[str] = frozenset()) -> list[str]:
-    docs = docstring_args(cls) | docstring_args(cls.__init__)
+def rows_of(
+    cls: type, prefix: str, group: str | None, linked: set[str] = frozenset(), more: tuple[type, ...] = ()
+) -> list[str]:
+    """One table row per argument of ``cls``; ``more`` are classes whose ``Args:`` document some of them."""
+    docs = {k: v for c in more for k, v in docstring_args(c).items()}
+    docs |= docstring_args(cls) | docstring_args(cls.__init__)
     rows = []
     if dataclasses.is_dataclass(cls):
         params = [
@@ -126,6 +128,7 @@ def rows_of(cls: type, prefix: str, group: str | None, linked: set[str] = frozen
 def build() -> str:
     import callbacks
     from datamodules import PrimitivesDataModule, SequenceDataModule
+    from pvmdnn.aids import TrainingAids
     from pvmdnn.config import ProprioceptivePathwayConfig, VisualPathwayConfig
     from pvmdnn.ers import ERSConfig
     from pvmdnn.lightning_module import PVMDNNModule
@@ -143,7 +146,7 @@ def build() -> str:
         "## The model: `model.init_args` (`pvmdnn.lightning_module.PVMDNNModule`)",
         "",
         head,
-        *rows_of(PVMDNNModule, "", "model", linked),
+        *rows_of(PVMDNNModule, "", "model", linked, (TrainingAids,)),
         "",
         "### `model.init_args.visual` (`pvmdnn.config.VisualPathwayConfig`)",
         "",

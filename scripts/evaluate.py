@@ -6,7 +6,7 @@
 
 ``RUN_DIR`` is a training's log folder (``runs/<name>/version_<k>``, holding ``config.yaml`` and
 ``checkpoints/``). Each row of the grid is an ERS setting; each (run, row, draw) is scored as
-``trainer.test`` scores the test split (:meth:`~pvmdnn.lightning_module.PVMDNNModule.ers_scores`,
+``trainer.test`` scores the test split (:func:`~pvmdnn.scoring.ers_scores`,
 all four conditions, the run's ``test_steps``) and appended to the JSON results file at once, so an
 interrupted evaluation resumes where it stopped: rows already in the file (same run, row, split,
 draw and settings) are not recomputed. A Markdown table (mean and min-max over the draws) is
@@ -40,6 +40,7 @@ from tqdm import tqdm  # noqa: E402
 
 from datamodules.sequence_datamodule import draws_of  # noqa: E402
 from datamodules.sequences import write_json_atomic  # noqa: E402
+from pvmdnn import scoring  # noqa: E402
 from pvmdnn.checkpointing import load_weights  # noqa: E402
 from pvmdnn.cli import PVMDNNCLI, upgrade_run_config  # noqa: E402
 from pvmdnn.ers import ERSConfig  # noqa: E402
@@ -138,13 +139,16 @@ def row_settings(model, row: Row) -> tuple[ERSConfig, list[str] | dict[str, list
 
 # ---------------------------------------------------------------------- runs
 def run_config(run_dir: Path) -> Path:
-    """The run's ``config.yaml``; a config of an earlier version (``data.init_args.seed``) is read as ``val_seed``."""
+    """The run's ``config.yaml``, a config of an earlier version upgraded (:func:`pvmdnn.cli.upgrade_run_config`)."""
     path = run_dir / "config.yaml"
     if not path.is_file():
         raise SystemExit(f"--run {run_dir}: no config.yaml (expected a training's log folder runs/<name>/version_<k>)")
     cfg = yaml.safe_load(path.read_text())
-    if not upgrade_run_config(cfg):
-        return path
+    try:
+        if not upgrade_run_config(cfg, str(path)):
+            return path
+    except ValueError as e:
+        raise SystemExit(str(e)) from e
     fixed = Path(tempfile.mkdtemp(prefix="evaluate_")) / "config.yaml"
     fixed.write_text(yaml.safe_dump(cfg, sort_keys=False))
     return fixed
@@ -252,7 +256,9 @@ def evaluate(
         references: dict[str, tuple] = {}
         for name, config, layers, settings, draw in todo:
             if name not in references:
-                references = {name: model.ers_references(train, gestures, config, layers)}
+                references = {
+                    name: scoring.ers_references(model.network, train, gestures, config, layers, model.device)
+                }
             recognition, subspace = references[name]
             batch = dm.split_batch(split, draw)
 
@@ -261,7 +267,18 @@ def evaluate(
                     bar.set_postfix_str(f"{name}, draw {draw}: step {t + 1}/{total}")
 
             start = time.perf_counter()
-            scores = model.ers_scores(batch, config, recognition, subspace, list(CONDITIONS), progress=step)
+            scores = scoring.ers_scores(
+                model.network,
+                model.codec,
+                batch,
+                config,
+                list(CONDITIONS),
+                model.test_steps,
+                recognition,
+                subspace,
+                step,
+                model.device,
+            )
             seconds = time.perf_counter() - start
             record = {
                 "run": str(run_dir),

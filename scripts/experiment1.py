@@ -29,7 +29,7 @@ from pvmdnn.lightning_module import PVMDNNModule  # noqa: E402
 def datamodule_of(config_path: Path):
     """The DataModule a run's saved config names (``data.class_path`` / ``init_args``)."""
     config = yaml.safe_load(config_path.read_text())
-    upgrade_run_config(config)
+    upgrade_run_config(config, str(config_path))
     data = config["data"]
     module, _, name = data["class_path"].rpartition(".")
     args = dict(data.get("init_args") or {})

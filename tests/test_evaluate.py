@@ -10,9 +10,9 @@ from pathlib import Path
 import pytest
 from conftest import load_script, tiny_args
 
+from pvmdnn import scoring
 from pvmdnn.ers import ERSConfig
 from pvmdnn.evaluation import CONDITIONS, METRICS
-from pvmdnn.lightning_module import PVMDNNModule
 
 evaluate = load_script("evaluate")
 ERS = "{window: 4, iterations: 3, lr: 0.1, layers: {motor: [VS, PF, PM, PS]}, start_intentions: {motor: true}}"
@@ -109,13 +109,13 @@ def test_a_resumed_evaluation_computes_only_the_missing_rows(first, run_dir, tmp
     out = tmp_path / "ablation.json"
     shutil.copy(done, out)
     calls = []
-    original = PVMDNNModule.ers_scores
+    original = scoring.ers_scores
 
-    def counted(self, batch, *args, **kwargs):
+    def counted(network, codec, batch, *args, **kwargs):
         calls.append(int(batch["vision"].shape[0]))
-        return original(self, batch, *args, **kwargs)
+        return original(network, codec, batch, *args, **kwargs)
 
-    monkeypatch.setattr(PVMDNNModule, "ers_scores", counted)
+    monkeypatch.setattr(scoring, "ers_scores", counted)
     args = ["--run", str(run_dir), "--ckpt", "last", "--out", str(out), "--no-progress"]
     records = evaluate.main([*args, "--draws", "1,2"])
     assert len(calls) == len(before)  # one per row, for draw 2 only

@@ -86,7 +86,7 @@ def test_last_checkpoint_is_the_final_epoch_and_best_the_lowest_closed_loop_loss
     assert logged == pytest.approx(epoch_mean, rel=1e-5)  # equal batches: the weighted mean is the plain one
     epoch_end_loss = epoch_mean
     # only the closed-loop epochs are ranked (ClosedLoopCheckpoint): β > 0 before epoch 20 in tiny.yaml
-    first_closed = cli.model.teacher_forcing_epochs
+    first_closed = cli.model.aids.teacher_forcing.epochs
     assert first_closed == 20
     closed = range(first_closed, 40)
     assert best_epoch == min(closed, key=epoch_end_loss.__getitem__), (best_epoch, epoch_end_loss)

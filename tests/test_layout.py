@@ -7,7 +7,17 @@ import ast
 import pytest
 from conftest import ROOT
 
-PLAIN_TORCH = ["network.py", "fast.py", "states.py", "ers.py", "codec.py", "config.py", "recognition.py"]
+PLAIN_TORCH = [
+    "network.py",
+    "fast.py",
+    "states.py",
+    "ers.py",
+    "codec.py",
+    "config.py",
+    "recognition.py",
+    "aids.py",
+    "scoring.py",
+]
 
 
 def imported_modules(path) -> set[str]:

@@ -18,6 +18,7 @@ from datamodules import PrimitivesDataModule, SequenceDataModule  # noqa: E402
 from datamodules.sequence_datamodule import draws_of  # noqa: E402
 from datamodules.sequences import load_sequences, save_sequences  # noqa: E402
 from datamodules.simulation.primitives import PrimitiveConfig  # noqa: E402
+from pvmdnn import scoring  # noqa: E402
 from pvmdnn.ers import ERSConfig  # noqa: E402
 from pvmdnn.lightning_module import PVMDNNModule  # noqa: E402
 
@@ -143,9 +144,11 @@ def _sequence_files(tmp_path) -> SequenceDataModule:
 def test_trainer_test_scores_the_test_split_only(tmp_path):
     dm = _sequence_files(tmp_path)
     module = _module(ers={"window": 2, "iterations": 2})
-    refs = module.ers_references(dm.training_batch(), dm.sequence_info["gesture"])
-    own = module.ers_scores(dm.split_batch("test"), None, *refs)
-    on_val = module.ers_scores(dm.split_batch("val"), None, *refs)
+    net, config, layers = module.network, module.ers_config, module.recognition_layers
+    refs = scoring.ers_references(net, dm.training_batch(), dm.sequence_info["gesture"], config, layers)
+    settings = (config, module.test_conditions, module.test_steps, *refs)
+    own = scoring.ers_scores(net, module.codec, dm.split_batch("test"), *settings)
+    on_val = scoring.ers_scores(net, module.codec, dm.split_batch("val"), *settings)
     os.remove(dm.val_ers_path)  # trainer.test never reads the validation file
     trainer = L.Trainer(
         inference_mode=False, logger=False, enable_checkpointing=False, enable_progress_bar=False, accelerator="cpu"
@@ -190,11 +193,13 @@ def test_ers_evaluation_runs_the_models_own_ers_on_the_validation_split(tmp_path
     assert config.subspace == module.ers_config.subspace and config.layers == module.ers_config.layers
     module.eval()
     val, train = dm.split_batch("val"), dm.training_batch()
-    own = module.ers_scores(val, config, *module.ers_references(train, dm.sequence_info["gesture"], config), steps=6)
-    plain_config = ERSConfig(window=2, iterations=3)
-    plain = module.ers_scores(
-        val, plain_config, *module.ers_references(train, dm.sequence_info["gesture"], plain_config), steps=6
-    )
+    net, layers, conditions = module.network, module.recognition_layers, module.test_conditions
+
+    def scores(config: ERSConfig) -> dict[str, dict[str, float]]:
+        refs = scoring.ers_references(net, train, dm.sequence_info["gesture"], config, layers)
+        return scoring.ers_scores(net, module.codec, val, config, conditions, 6, *refs)
+
+    own, plain = scores(config), scores(ERSConfig(window=2, iterations=3))
     for condition, metrics in own.items():
         for name, value in metrics.items():
             assert logged[f"val/ers/{condition}/{name}"] == pytest.approx(value, rel=1e-5, nan_ok=True)
