@@ -171,3 +171,20 @@ def test_a_run_config_of_an_earlier_version_is_read_with_val_seed(tmp_path):
     assert fixed != tmp_path / "config.yaml"  # the run's own file is left as it is
     assert yaml.safe_load(fixed.read_text())["data"]["init_args"] == {"val_seed": 0, "length": 16}
     assert "seed" in yaml.safe_load((tmp_path / "config.yaml").read_text())["data"]["init_args"]
+
+
+def test_a_run_folder_with_the_removed_aids_at_zero_still_loads(run_dir, tmp_path):
+    """A config.yaml of an earlier version saved fast_reset: 0.0, sequence_chain: 0.0: dropped; a non-zero one refused."""
+    import yaml
+
+    old = tmp_path / "old"
+    shutil.copytree(run_dir, old)
+    config = yaml.safe_load((run_dir / "config.yaml").read_text())
+    config["model"]["init_args"] |= {"fast_reset": 0.0, "sequence_chain": 0.0}
+    (old / "config.yaml").write_text(yaml.safe_dump(config, sort_keys=False))
+    model, _, path = evaluate.load_run(old, "last", [])
+    assert path == old / "checkpoints" / "last.ckpt" and "fast_reset" not in model.hparams
+    config["model"]["init_args"]["sequence_chain"] = 0.5
+    (old / "config.yaml").write_text(yaml.safe_dump(config, sort_keys=False))
+    with pytest.raises(SystemExit, match=r"model.sequence_chain = 0.5: these training aids were removed"):
+        evaluate.run_config(old)
