@@ -174,7 +174,7 @@ def test_a_run_config_of_an_earlier_version_is_read_with_val_seed(tmp_path):
 
 
 def test_a_run_folder_with_the_removed_aids_at_zero_still_loads(run_dir, tmp_path):
-    """A config.yaml of an earlier version saved fast_reset: 0.0, sequence_chain: 0.0: dropped; a non-zero one refused."""
+    """A config.yaml of an earlier version has fast_reset: 0.0, sequence_chain: 0.0: dropped; non-zero: refused."""
     import yaml
 
     old = tmp_path / "old"
