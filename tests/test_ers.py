@@ -18,6 +18,7 @@ from pvmdnn.ers import (
     StateSubspace,
     SubspaceCoordinates,
     entrain,
+    nearest_state_penalty,
 )
 from pvmdnn.network import PVMDNN, prediction_errors
 
@@ -562,11 +563,11 @@ def test_nearest_state_penalty_is_the_squared_distance_to_the_nearest_training_s
     inside = torch.tensor([True, False, True]).view(3, 1, 1, 1)
     total_var = states.var(0).sum()
     coords = {"VS": SubspaceCoordinates(None, inside, None, None, states, total_var)}
-    got = ErrorRegression.nearest_state_penalty({"VS": u}, coords)
+    got = nearest_state_penalty({"VS": u}, coords)
     brute = torch.tensor([min(float(((x - m) ** 2).sum()) for m in states) for x in u.flatten(1)], dtype=torch.float64)
     want = brute / total_var * torch.tensor([1.0, 0.0, 1.0], dtype=torch.float64)
     torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-10)
-    on_a_state = ErrorRegression.nearest_state_penalty({"VS": states[4].view(1, 1, 2, 3)}, {"VS": coords["VS"]})
+    on_a_state = nearest_state_penalty({"VS": states[4].view(1, 1, 2, 3)}, {"VS": coords["VS"]})
     assert float(on_a_state[0]) < 1e-10
 
 
@@ -584,7 +585,7 @@ def test_subspace_prior_pulls_the_window_start_towards_the_training_states(train
     }
 
     def distance(res):
-        return float(ErrorRegression.nearest_state_penalty({"VS": res.final_window_initial["VS"]}, coords)[0])
+        return float(nearest_state_penalty({"VS": res.final_window_initial["VS"]}, coords)[0])
 
     free = ErrorRegression(net, config, sub).run(v[1:2], m[1:2], steps=steps)
     pulled = ErrorRegression(net, dataclasses.replace(config, subspace_prior=10.0), sub).run(

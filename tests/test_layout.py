@@ -7,7 +7,18 @@ import ast
 import pytest
 from conftest import ROOT
 
-PLAIN_TORCH = ["network.py", "fast.py", "states.py", "ers.py", "codec.py", "config.py", "recognition.py"]
+PLAIN_TORCH = [
+    "network.py",
+    "fast.py",
+    "states.py",
+    "ers/__init__.py",
+    "ers/config.py",
+    "ers/engine.py",
+    "ers/repertoire.py",
+    "codec.py",
+    "config.py",
+    "recognition.py",
+]
 
 
 def imported_modules(path) -> set[str]:
@@ -59,3 +70,13 @@ def test_no_import_cycles_among_the_package_modules():
     for module in graph:
         if module not in state:
             visit(module, [])
+
+
+def test_the_ers_repertoire_does_not_import_the_engine():
+    """pvmdnn.ers: the engine may import the repertoire, never the reverse; both take the config."""
+    graph = project_graph()
+    assert "pvmdnn.ers.engine" not in graph["pvmdnn.ers.repertoire"]
+    assert "pvmdnn.ers" not in graph["pvmdnn.ers.repertoire"]  # nor through the package's re-exports
+    assert "pvmdnn.ers.engine" not in graph["pvmdnn.ers.config"]
+    assert "pvmdnn.ers.repertoire" not in graph["pvmdnn.ers.config"]
+    assert "pvmdnn.ers.config" in graph["pvmdnn.ers.engine"] and "pvmdnn.ers.config" in graph["pvmdnn.ers.repertoire"]
