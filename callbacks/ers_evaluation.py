@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import lightning as L
 import torch
 
@@ -60,7 +58,7 @@ class ERSEvaluation(L.Callback):
 
     def config_for(self, pl_module: L.LightningModule) -> ERSConfig:
         """The model's ERS settings with this callback's overrides."""
-        return dataclasses.replace(pl_module.ers_config, **self.overrides)
+        return pl_module.ers_config.replace(**self.overrides)
 
     def on_validation_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         if not due(trainer, self.every_n_epochs):

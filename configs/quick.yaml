@@ -76,18 +76,17 @@ model:
       window: 25
       iterations: 10
       lr: 0.1
-      layers:                    # the states each condition's ERS updates
-        vision: [VF, VM, VS]
-        motor: [VS, PF, PM, PS]
-      start_layers:              # V_S joins once the window has left t = 0
-        motor: [PF, PM, PS]
-      subspace:                  # V_S, P_M, P_S move along their leading training-run directions
-        motor: {VS: 32, PM: 8, PS: 6}
-      subspace_scale: 2.0
-      subspace_prior: 1.0        # pull towards the nearest training state
-      start_intentions: true     # the first window starts from a mixture of the learned intentions
-      proposals:                 # a sliding window may jump to a training run's state
-        motor: true
+      extensions:                # beyond the paper (docs/extensions.md)
+        start_intentions: true   # every condition's first window starts from a mixture of the learned intentions
+        vision:                  # ERS on vision
+          layers: [VF, VM, VS]   # the states it updates
+        motor:                   # ERS on the joints
+          layers: [VS, PF, PM, PS]
+          start_layers: [PF, PM, PS]       # V_S joins once the window has left t = 0
+          subspace: {VS: 32, PM: 8, PS: 6} # V_S, P_M, P_S move along their leading training-run directions
+          proposals: true        # a sliding window may jump to a training run's state
+        subspace_scale: 2.0      # a subspace step in standard deviations
+        subspace_prior: 1.0      # pull towards the nearest training state
     test_steps: null             # every step of the ERS test sequences
     recognition_layers:          # the layers each modality's conditions are recognised on
       vision: [VS, PS]

@@ -162,14 +162,24 @@ class ArgumentParser(argparse.ArgumentParser):
 def upgrade_run_config(config: dict) -> bool:
     """Rename, in place, the keys a run's saved ``config.yaml`` of an earlier version spells differently.
 
-    ``data.init_args.seed`` (the ERS sequences' seed) is now ``val_seed`` (the validation draw). Returns
-    whether anything was renamed.
+    ``data.init_args.seed`` (the ERS sequences' seed) is now ``val_seed`` (the validation draw), and
+    ``model.init_args.ers`` in the flat layout (every option beside ``window``, e.g. ``layers: {motor: [...]}``)
+    is rewritten into :class:`~pvmdnn.ers.ERSConfig`'s: the paper's settings and one ``extensions`` object
+    (:func:`pvmdnn.ers.config.upgrade_mapping`). Returns whether anything was rewritten.
     """
+    from pvmdnn.ers.config import LEGACY_KEYS, upgrade_mapping
+
+    changed = False
     init = (config.get("data") or {}).get("init_args") or {}
-    if "seed" not in init:
-        return False
-    init["val_seed"] = init.pop("seed")
-    return True
+    if "seed" in init:
+        init["val_seed"] = init.pop("seed")
+        changed = True
+    model = (config.get("model") or {}).get("init_args") or {}
+    ers = model.get("ers")
+    if isinstance(ers, dict) and any(k in ers for k in LEGACY_KEYS):
+        model["ers"] = upgrade_mapping(ers)
+        changed = True
+    return changed
 
 
 def find_checkpoint(which: str, folders: Sequence[str | Path]) -> Path:

@@ -241,7 +241,7 @@ class PVMDNNModule(L.LightningModule):
         self.lr_scheduler_factory = lr_scheduler
         self.image_log_every_n_epochs = image_log_every_n_epochs
         if isinstance(ers, dict):  # e.g. PVMDNNModule(..., ers={"window": 10}) from Python
-            ers = ERSConfig(**ers)
+            ers = ERSConfig.from_mapping(ers)  # the flat layout of earlier versions too
         if ers is not None and not isinstance(ers, ERSConfig):
             raise TypeError(f"model.ers must be an ERSConfig or a mapping of its fields, got {type(ers).__name__}")
         self.ers_config = ers or ERSConfig()

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor
@@ -131,7 +131,7 @@ class OnlineERS(_Stream):
         if modality not in MODALITIES:
             raise ValueError(f"OnlineERS modality must be one of {MODALITIES}, got {modality!r}")
         if budget_ms is not None:
-            config = replace(config, budget_ms=budget_ms)  # checked by ERSConfig
+            config = config.replace(budget_ms=budget_ms)  # checked by ERSConfig
         self.ers = ErrorRegression(network, config, subspace, clock)
         self.config = self.ers.config
         self.modality = modality

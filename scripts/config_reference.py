@@ -38,21 +38,26 @@ EXTENSIONS = {
         "loss_reduction",
         "lateral_timing",
     },
-    "ers": {
+    "ers": {"extensions"},
+    # every key of model.init_args.ers.extensions (and of its condition blocks) is beyond the paper
+    "ers.extensions": {
         "layers",
-        "unoptimised_start",
         "start_layers",
+        "unoptimised_start",
         "subspace",
-        "subspace_scale",
-        "subspace_prior",
         "start_intentions",
         "proposals",
-        "proposal_candidates",
         "stop_error",
         "stop_improvement",
+        "vision",
+        "motor",
+        "both",
+        "subspace_scale",
+        "subspace_prior",
+        "proposal_candidates",
+        "keep_moments",
         "stop_patience",
         "budget_ms",
-        "keep_moments",
     },
 }
 SKIP = {"self", "args", "kwargs"}
@@ -103,7 +108,11 @@ def show(value: object) -> str:
 
 
 def rows_of(cls: type, prefix: str, group: str | None, linked: set[str] = frozenset()) -> list[str]:
-    docs = docstring_args(cls) | docstring_args(cls.__init__)
+    docs = {}
+    for base in reversed(cls.__mro__):  # a dataclass's inherited fields are documented by its base
+        if "__doc__" in vars(base) and base is not object:
+            docs |= docstring_args(base)
+    docs |= docstring_args(cls) | docstring_args(cls.__init__)
     rows = []
     if dataclasses.is_dataclass(cls):
         params = [
@@ -128,6 +137,7 @@ def build() -> str:
     from datamodules import PrimitivesDataModule, SequenceDataModule
     from pvmdnn.config import ProprioceptivePathwayConfig, VisualPathwayConfig
     from pvmdnn.ers import ERSConfig
+    from pvmdnn.ers.config import ConditionExtensions, ERSExtensions
     from pvmdnn.lightning_module import PVMDNNModule
 
     head = "| key | default | paper / extension | meaning |\n| --- | --- | --- | --- |"
@@ -159,6 +169,22 @@ def build() -> str:
         "",
         head,
         *rows_of(ERSConfig, "ers.", "ers"),
+        "",
+        "#### `model.init_args.ers.extensions` (`pvmdnn.ers.config.ERSExtensions`)",
+        "",
+        "Everything beyond the paper's ERS, `null` by default (none). A per-condition key set here holds for every",
+        "condition; a condition's block below sets it for that condition alone.",
+        "",
+        head,
+        *rows_of(ERSExtensions, "ers.extensions.", "ers.extensions"),
+        "",
+        "#### `model.init_args.ers.extensions.{vision,motor,both}` (`pvmdnn.ers.config.ConditionExtensions`)",
+        "",
+        "One condition's extensions (ERS on vision, on the joints, on both); a key left `null` takes the",
+        "`extensions` level's value, else the paper's.",
+        "",
+        head,
+        *rows_of(ConditionExtensions, "ers.extensions.<condition>.", "ers.extensions"),
         "",
         "## The data: `data.init_args`",
         "",

@@ -85,7 +85,7 @@ def main(argv: list[str] | None = None) -> dict:
     print(header)
     for name, kw in criteria:
         for keep in moments:
-            cfg = dataclasses.replace(config, keep_moments=keep, stop_patience=opts.stop_patience, **kw)
+            cfg = config.replace(keep_moments=keep, stop_patience=opts.stop_patience, **kw)
             start = time.perf_counter()
             with torch.inference_mode(False):
                 scores, _ = experiment2_scores(

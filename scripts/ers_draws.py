@@ -30,7 +30,7 @@ import torch  # noqa: E402
 from datamodules.sequence_datamodule import SequenceDataset  # noqa: E402
 from pvmdnn.checkpointing import load_weights  # noqa: E402
 from pvmdnn.cli import PVMDNNCLI  # noqa: E402
-from pvmdnn.ers import ERSConfig  # noqa: E402
+from pvmdnn.ers import MODALITIES, ERSConfig  # noqa: E402
 from pvmdnn.evaluation import (  # noqa: E402
     _condition_scores,
     experiment2_scores,
@@ -70,8 +70,8 @@ def main(argv: list[str] | None = None) -> dict:
     load_weights(cli.model, cli.config["ckpt_path"])
     model, dm = cli.model.eval(), cli.datamodule
     net, codec = model.network, dm.codec  # the data's codec (fitted where the file has none)
-    extra = {"layers": {k: tuple(v) for k, v in opts.layers.items()}} if opts.layers else {}
-    config = ERSConfig(window=opts.window, iterations=opts.iterations, lr=opts.lr, **extra)
+    extra = {m: {"layers": list(v)} for m, v in opts.layers.items()} if opts.layers else None
+    config = ERSConfig(window=opts.window, iterations=opts.iterations, lr=opts.lr, extensions=extra)
     train = dm.training_batch()
     exp1, _ = generation_scores(net, codec, train)
     targets = recognition_targets(net, train, dm.sequence_info["gesture"])
@@ -114,7 +114,7 @@ def main(argv: list[str] | None = None) -> dict:
     )
     print(
         f"over {len(pooled)} draws, W={config.window}, {config.iterations} iterations, lr {config.lr}, "
-        f"steps {opts.steps}, layers {config.layers}:"
+        f"steps {opts.steps}, layers {dict((m, config.layers_for(m)) for m in MODALITIES)}:"
     )
     for c, m in summary.items():
         print(f"  {c:<16}" + "  ".join(f"{k} {mu:.4f} ± {sd:.4f}" for k, (mu, sd) in m.items()))

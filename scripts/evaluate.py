@@ -42,7 +42,8 @@ from datamodules.sequence_datamodule import draws_of  # noqa: E402
 from datamodules.sequences import write_json_atomic  # noqa: E402
 from pvmdnn.checkpointing import load_weights  # noqa: E402
 from pvmdnn.cli import PVMDNNCLI, upgrade_run_config  # noqa: E402
-from pvmdnn.ers import ERSConfig  # noqa: E402
+from pvmdnn.ers import MODALITIES, ERSConfig  # noqa: E402
+from pvmdnn.ers.config import CONDITION_KEYS, PAPER_KEYS, SHARED_KEYS  # noqa: E402
 from pvmdnn.evaluation import CONDITIONS  # noqa: E402
 from pvmdnn.network import SLOW_LAYERS  # noqa: E402
 
@@ -50,7 +51,8 @@ PLAIN = "paper ERS"
 FULL = "run's ERS (all)"
 #: Settings of the paper's ERS that every row takes from the run (the paper: W = 30, 50 iterations, lr 0.1).
 SHARED = ("window", "iterations", "lr")
-#: ERSConfig fields that go together in one ablation row (a field not named here is a row of its own).
+#: Keys of ``ers.extensions`` that go together in one ablation row (a key not named here is a row of its own);
+#: a row sets them as the run does, at the ``extensions`` level and in every condition's block.
 EXTENSIONS: dict[str, tuple[str, ...]] = {
     "layers": ("layers",),
     "start_layers": ("start_layers",),
@@ -64,23 +66,45 @@ Row = dict[str, Any]  # ERSConfig overrides, plus optional "base" ("run" or "pap
 
 
 def extension_groups() -> dict[str, tuple[str, ...]]:
-    """Every ERSConfig field beyond :data:`SHARED`, grouped as in :data:`EXTENSIONS`."""
+    """Every key of ``ers.extensions`` grouped as in :data:`EXTENSIONS`, then the paper's ERSConfig keys beyond
+    :data:`SHARED` (a run may set those differently from the paper too), one row each."""
     named = {k for keys in EXTENSIONS.values() for k in keys}
-    rest = {f.name: (f.name,) for f in dataclasses.fields(ERSConfig) if f.name not in named and f.name not in SHARED}
-    return {**EXTENSIONS, **rest}
+    rest = {k: (k,) for k in (*CONDITION_KEYS, *SHARED_KEYS) if k not in named}
+    paper = {k: (k,) for k in PAPER_KEYS if k not in SHARED}
+    return {**EXTENSIONS, **rest, **paper}
 
 
 def _differs(a: object, b: object) -> bool:
     return json.dumps(a, sort_keys=True, default=str) != json.dumps(b, sort_keys=True, default=str)
 
 
+def _setting(config: ERSConfig, key: str) -> Any:
+    """A paper or shared extension key's value, or a per-condition key as each condition sets it."""
+    if key in CONDITION_KEYS:
+        return {m: config.setting(m, key) for m in MODALITIES}
+    return getattr(config, key)
+
+
+def _only(config: ERSConfig, keys: tuple[str, ...]) -> Row:
+    """The overrides that give the paper's ERS these keys of ``config`` (an ``extensions`` mapping of them)."""
+    if all(k in PAPER_KEYS for k in keys):
+        return {k: getattr(config, k) for k in keys}
+    ext = config.extensions_mapping() or {}
+    out = {k: v for k, v in ext.items() if k in keys}
+    for m in MODALITIES:
+        block = {k: v for k, v in (ext.get(m) or {}).items() if k in keys}
+        if block:
+            out[m] = block
+    return {"extensions": out}
+
+
 def ablation_grid(model) -> dict[str, Row]:
-    """The paper's plain ERS, each of the run's ERS extensions added alone, then all of the run's."""
+    """The paper's plain ERS, the paper's plus each of the run's ERS extensions alone, then all of the run's."""
     run, paper = model.ers_config, ERSConfig()
     rows: dict[str, Row] = {PLAIN: {"base": "paper"}}
     for name, keys in extension_groups().items():
-        if any(_differs(getattr(run, k), getattr(paper, k)) for k in keys):
-            rows[f"paper + {name}"] = {"base": "paper", **{k: getattr(run, k) for k in keys}}
+        if any(_differs(_setting(run, k), _setting(paper, k)) for k in keys):
+            rows[f"paper + {name}"] = {"base": "paper", **_only(run, keys)}
     if _differs(model.recognition_layers, list(SLOW_LAYERS)):
         rows[f"paper + {RECOGNITION}"] = {"base": "paper", RECOGNITION: model.recognition_layers}
     rows[FULL] = {"base": "run"}
@@ -131,7 +155,7 @@ def row_settings(model, row: Row) -> tuple[ERSConfig, list[str] | dict[str, list
     else:
         raise ValueError(f"a grid row's base must be 'run' or 'paper', got {base!r}")
     try:
-        return dataclasses.replace(config, **row), layers
+        return config.replace(**row), layers
     except (TypeError, ValueError) as e:
         raise ValueError(f"grid row {row}: {e}") from e
 
@@ -193,6 +217,18 @@ def _plain(obj: Any) -> Any:
     return json.loads(json.dumps(obj, default=str))
 
 
+def comparable(settings: dict[str, Any] | None) -> Any:
+    """A record's ``settings`` with its ERS as every condition resolves it, so that a record written with the
+    flat ``ers`` layout of earlier versions still matches the same settings in the current layout."""
+    if not isinstance(settings, dict) or not isinstance(settings.get("ers"), dict):
+        return settings
+    try:
+        ers = ERSConfig.from_mapping(settings["ers"]).resolved()
+    except (TypeError, ValueError):
+        return settings
+    return _plain({**settings, "ers": ers})
+
+
 def record_key(record: dict[str, Any]) -> tuple:
     return record["run"], record["row"], record["split"], record["draw"]
 
@@ -245,7 +281,7 @@ def evaluate(
             for draw in chosen:
                 key = (str(run_dir), name, split, int(draw))
                 wanted.append(key)
-                if key in index and records[index[key]].get("settings") == settings:
+                if key in index and comparable(records[index[key]].get("settings")) == comparable(settings):
                     continue
                 todo.append((name, config, layers, settings, int(draw)))
         bar = tqdm(total=len(todo), desc=f"{run_dir.name} {grid}/{split}", disable=not progress, dynamic_ncols=True)

@@ -23,7 +23,6 @@ same under ``tensorboard/``; prints a table.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 import os
@@ -187,7 +186,7 @@ def load_setup(opts: argparse.Namespace) -> Setup:
     model = PVMDNNModule.load_from_checkpoint(ckpt, map_location="cpu").eval().to(device)
     overrides = {k: getattr(opts, k) for k in ("window", "iterations", "lr") if getattr(opts, k) is not None}
     try:
-        ers_config = dataclasses.replace(model.ers_config, **overrides)
+        ers_config = model.ers_config.replace(**overrides)
     except ValueError as e:
         raise SystemExit(f"ERS settings: {e}") from e
     train = {k: v.to(device) for k, v in dm.training_batch().items()}  # simulates the data if not cached

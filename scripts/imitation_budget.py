@@ -14,7 +14,6 @@ recognition, ERS iterations, step time and the real-time factor) and ``budget_ta
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import platform
 import sys
@@ -84,7 +83,7 @@ def markdown(rows: list[dict]) -> str:
 def main(argv: list[str] | None = None) -> dict:
     opts = parse(argv)
     setup = imitate.load_setup(opts)
-    setup.ers_config = dataclasses.replace(setup.ers_config, budget_ms=None)  # "none" is no budget at all
+    setup.ers_config = setup.ers_config.replace(budget_ms=None)  # "none" is no budget at all
     out = imitate.check_out(Path(opts.out) if opts.out else imitate.default_out(setup.config_path) / "budget")
     plan, labels = imitate.demonstration(setup, opts)
     order = imitate.demonstrated_order(labels, setup.names)

@@ -76,3 +76,63 @@ def test_the_configuration_reference_is_current():
         [sys.executable, str(ROOT / "scripts" / "config_reference.py"), "--check"], capture_output=True, text=True
     )
     assert proc.returncode == 0, proc.stderr
+
+
+#: configs/quick.yaml's ERS block in the flat layout of earlier versions (runs trained before keep evaluating).
+QUICK_FLAT_ERS = {
+    "window": 25,
+    "iterations": 10,
+    "lr": 0.1,
+    "layers": {"vision": ["VF", "VM", "VS"], "motor": ["VS", "PF", "PM", "PS"]},
+    "start_layers": {"motor": ["PF", "PM", "PS"]},
+    "subspace": {"motor": {"VS": 32, "PM": 8, "PS": 6}},
+    "subspace_scale": 2.0,
+    "subspace_prior": 1.0,
+    "start_intentions": True,
+    "proposals": {"motor": True},
+}
+
+
+def quick_ers():
+    """quick.yaml's ERS as the LightningCLI parses and instantiates it (``model.init_args.ers``)."""
+    from jsonargparse import ArgumentParser
+
+    from pvmdnn.ers import ERSConfig
+
+    ers = parse("quick.yaml").model.init_args.ers
+    p = ArgumentParser()
+    p.add_argument("--ers", type=ERSConfig)
+    return p.instantiate_classes(p.parse_object({"ers": ers.as_dict() if hasattr(ers, "as_dict") else ers})).ers
+
+
+def test_quick_yaml_ers_is_the_paper_settings_and_one_extensions_block():
+    from pvmdnn.ers import ERSConfig
+
+    config = quick_ers()
+    assert isinstance(config, ERSConfig)
+    assert (config.window, config.iterations, config.lr) == (25, 10, 0.1)
+    assert config.extensions is not None and config.extensions.motor.proposals is True
+    assert config.layers_for("vision") == ("VF", "VM", "VS") and len(config.layers_for("both")) == 6
+    assert all(config.start_intentions_for(m) for m in ("vision", "motor", "both"))  # the extensions level
+
+
+def test_the_flat_layout_of_earlier_versions_resolves_to_the_same_settings():
+    """ERSConfig.from_mapping and upgrade_run_config read the flat ``ers`` of runs trained before."""
+    import copy
+
+    from pvmdnn.cli import upgrade_run_config
+    from pvmdnn.ers import ERSConfig
+
+    new = quick_ers()
+    assert ERSConfig.from_mapping(QUICK_FLAT_ERS).resolved() == new.resolved()
+    run = {"model": {"init_args": {"ers": copy.deepcopy(QUICK_FLAT_ERS)}}, "data": {"init_args": {"seed": 3}}}
+    assert upgrade_run_config(run)
+    upgraded = run["model"]["init_args"]["ers"]
+    assert "layers" not in upgraded and set(upgraded["extensions"]) >= {"vision", "motor", "subspace_scale"}
+    assert ERSConfig(**upgraded).resolved() == new.resolved()  # the new layout, read as the CLI reads it
+    assert run["data"]["init_args"] == {"val_seed": 3}
+    assert not upgrade_run_config(run)  # already current: nothing to rewrite
+    # a checkpoint pickled with the flat ERSConfig unpickles into the new one
+    old = ERSConfig.__new__(ERSConfig)
+    old.__setstate__({**QUICK_FLAT_ERS, "keep_moments": False, "budget_ms": None})
+    assert old.resolved() == new.resolved()

@@ -40,8 +40,8 @@ def test_two_process_ddp_fit_validate_and_test(tmp_path, tiny_data_dir):
         "4",
         "--trainer.check_val_every_n_epoch",
         "2",
-        "--model.init_args.ers.subspace",
-        "{motor: {VS: 2}}",  # each rank builds the state subspace from the training sequences
+        "--model.init_args.ers.extensions",
+        "{motor: {subspace: {VS: 2}}}",  # each rank builds the state subspace from the training sequences
     )
     two_process_fit(tmp_path, args)
     runs = sorted((tmp_path / "runs" / "tiny").glob("version_*"))

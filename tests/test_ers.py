@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import copy
-import dataclasses
 import math
 
 import pytest
@@ -76,7 +75,7 @@ def trained_on_device(trained):
 
 
 def small_config(**kw) -> ERSConfig:
-    return ERSConfig(**{"window": 3, "iterations": 5, "lr": 0.1, **kw})
+    return ERSConfig.from_mapping({"window": 3, "iterations": 5, "lr": 0.1, **kw})  # the flat layout, upgraded
 
 
 def test_ers_lowers_window_error(trained):
@@ -263,20 +262,20 @@ def test_entrainment_uses_only_the_named_modality(trained, modality, external, c
         ({"unobserved_first_input": "zeros"}, "unobserved_first_input"),
         ({"unoptimised_start": "zeros"}, "unoptimised_start"),
         ({"unoptimised_start": {"touch": "neutral"}}, "unoptimised_start"),
-        ({"unoptimised_start": {"motor": "zeros"}}, "unoptimised_start.motor"),
+        ({"unoptimised_start": {"motor": "zeros"}}, "extensions.motor.unoptimised_start"),
         ({"layers": ()}, "layers"),
         ({"layers": ("VS", "VX")}, "layers"),
         ({"layers": {"touch": ("VS",)}}, "layers"),
-        ({"layers": {"motor": ()}}, "layers.motor"),
+        ({"layers": {"motor": ()}}, "extensions.motor.layers"),
         ({"start_layers": ("VS", "VX")}, "start_layers"),
         ({"start_layers": {"touch": ("VS",)}}, "start_layers"),
         ({"layers": {"motor": ("PF", "PM", "PS")}, "start_layers": {"motor": ("VS", "PS")}}, "start_layers"),
         ({"layers": ("VS", "PS"), "start_layers": ("VF",)}, "start_layers"),
-        ({"subspace": {"VX": 4}}, "ers.subspace"),
-        ({"subspace": {"VS": 0}}, "ers.subspace.VS"),
-        ({"subspace": {"motor": {"VS": 2.5}}}, "ers.subspace.motor.VS"),
-        ({"subspace": {"motor": "VS"}}, "ers.subspace.motor"),
-        ({"subspace": {"motor": {"VS": 4}}, "layers": {"motor": ("PF", "PM", "PS")}}, "ers.subspace"),
+        ({"subspace": {"VX": 4}}, "extensions.subspace"),
+        ({"subspace": {"VS": 0}}, "extensions.subspace.VS"),
+        ({"subspace": {"motor": {"VS": 2.5}}}, "extensions.motor.subspace.VS"),
+        ({"subspace": {"motor": "VS"}}, "extensions.motor.subspace"),
+        ({"subspace": {"motor": {"VS": 4}}, "layers": {"motor": ("PF", "PM", "PS")}}, "extensions.motor.subspace"),
         ({"subspace_scale": 0.0}, "subspace_scale"),
         ({"subspace_scale": math.nan}, "subspace_scale"),
         ({"subspace": {"VS": 4}, "subspace_prior": -1.0}, "subspace_prior"),
@@ -285,15 +284,15 @@ def test_entrainment_uses_only_the_named_modality(trained, modality, external, c
         ({"subspace": {}, "subspace_prior": 1.0}, "subspace_prior"),
         ({"start_intentions": "yes"}, "start_intentions"),
         ({"start_intentions": {"touch": True}}, "start_intentions"),
-        ({"start_intentions": {"motor": 1}}, "start_intentions.motor"),
-        ({"proposals": "yes"}, "ers.proposals"),
-        ({"proposals": {"touch": True}}, "ers.proposals"),
-        ({"proposal_candidates": 0}, "ers.proposal_candidates"),
+        ({"start_intentions": {"motor": 1}}, "extensions.motor.start_intentions"),
+        ({"proposals": "yes"}, "extensions.proposals"),
+        ({"proposals": {"touch": True}}, "extensions.proposals"),
+        ({"proposal_candidates": 0}, "extensions.proposal_candidates"),
     ],
 )
 def test_config_validation(kwargs, key):
     with pytest.raises(ValueError, match=key):
-        ERSConfig(**kwargs)
+        ERSConfig.from_mapping(kwargs)
 
 
 def test_run_argument_validation(trained):
@@ -429,7 +428,7 @@ def test_unoptimised_start_per_modality(trained):
     # The visual pathway of the motor condition restarts from neutral, the vision condition's P carries on.
     assert torch.equal(mixed.final_window_initial["VS"][1], torch.zeros_like(mixed.final_window_initial["VS"][1]))
     assert mixed.final_window_initial["PS"][0].abs().sum() > 0
-    assert ERSConfig(unoptimised_start={"motor": "neutral"}).start_for("vision") == "carry"
+    assert ERSConfig.from_mapping({"unoptimised_start": {"motor": "neutral"}}).start_for("vision") == "carry"
 
 
 def test_start_layers_hold_layers_back_until_the_window_slides(trained):
@@ -514,7 +513,7 @@ def test_ers_moves_a_subspace_layer_only_along_its_directions(trained):
     assert residual.norm() > 1e-3  # per-unit Adam leaves the subspace
     # Every other layer is optimised per unit as before; the scale changes the steps of the coordinates.
     assert res.final_window_initial["PS"].abs().sum() > 0
-    wider = ErrorRegression(net, dataclasses.replace(config, subspace_scale=1.0), sub).run(v[:1], m[:1], steps=steps)
+    wider = ErrorRegression(net, config.replace(subspace_scale=1.0), sub).run(v[:1], m[:1], steps=steps)
     assert not torch.allclose(wider.final_window_initial["VS"], res.final_window_initial["VS"])
 
 
@@ -526,7 +525,8 @@ def test_a_per_modality_subspace_leaves_the_other_condition_of_the_batch_as_it_w
     config = small_config(subspace={"motor": {"VS": 4, "PS": 2}})
     assert config.subspace_components == {"VS": 4, "PS": 2}
     assert config.subspace_for("vision") == {}
-    assert ERSConfig(subspace={}).subspace is None and ERSConfig(subspace={"motor": {}}).subspace is None  # none
+    assert not ERSConfig.from_mapping({"subspace": {}}).subspace_components  # none
+    assert not ERSConfig.from_mapping({"subspace": {"motor": {}}}).needs_training_sequences
     steps = 8  # W = 3: the window slides five times, warm-starting the subspace layers too
     both = ErrorRegression(net, config, sub).run(v, m, steps=steps, modality=["vision", "motor"])
     vision_alone = ErrorRegression(net, small_config()).run(v[:1], m[:1], steps=steps, modality="vision")
@@ -588,23 +588,21 @@ def test_subspace_prior_pulls_the_window_start_towards_the_training_states(train
         return float(nearest_state_penalty({"VS": res.final_window_initial["VS"]}, coords)[0])
 
     free = ErrorRegression(net, config, sub).run(v[1:2], m[1:2], steps=steps)
-    pulled = ErrorRegression(net, dataclasses.replace(config, subspace_prior=10.0), sub).run(
-        v[1:2], m[1:2], steps=steps
-    )
+    pulled = ErrorRegression(net, config.replace(subspace_prior=10.0), sub).run(v[1:2], m[1:2], steps=steps)
     assert distance(pulled) < distance(free)
     # The reported window errors are E_P alone: at t = 1 both runs start from the same neutral state.
     assert pulled.window_error_initial[0, 1] == free.window_error_initial[0, 1]
     assert not torch.allclose(pulled.final_window_initial["VS"], free.final_window_initial["VS"])
     # The penalty needs the training states themselves, not only their directions.
     with pytest.raises(ValueError, match="training states"):
-        ErrorRegression(net, dataclasses.replace(config, subspace_prior=1.0), StateSubspace(sub.directions))
+        ErrorRegression(net, config.replace(subspace_prior=1.0), StateSubspace(sub.directions))
 
 
 def test_start_intentions_start_the_unoptimised_layers_in_the_span_of_the_learned_intentions(trained):
     net, vision, motor = trained
     w = 4
     plain = small_config(window=w, iterations=10, modality="motor", layers={"motor": ("PF", "PM", "PS")})
-    mixed = dataclasses.replace(plain, start_intentions={"motor": True})
+    mixed = plain.replace(start_intentions={"motor": True})
     ref = ErrorRegression(net, plain).run(vision[1:2], motor[1:2], steps=w)
     res = ErrorRegression(net, mixed).run(vision[1:2], motor[1:2], steps=w)
     # The visual layers, which the motor condition does not optimise, start neutral without the option...
@@ -632,7 +630,7 @@ def test_start_intentions_recall_the_unobserved_modality_of_a_training_sequence(
     config = small_config(window=w, iterations=10, modality="motor", layers={"motor": ("PF", "PM", "PS")})
     errors = {}
     for flag in (False, True):
-        res = ErrorRegression(net, dataclasses.replace(config, start_intentions=flag)).run(vision, motor, steps=w)
+        res = ErrorRegression(net, config.replace(start_intentions=flag)).run(vision, motor, steps=w)
         errors[flag] = float(res.vision_error[:, 1:].mean())  # frames 2..W, never observed
     assert errors[True] < 0.7 * errors[False]
 
@@ -734,7 +732,7 @@ def test_proposals_recall_the_frames_of_a_primitive_that_starts_mid_sequence(tra
     config = small_config(window=w, iterations=5, modality="motor", layers={"motor": ("PF", "PM", "PS")})
     errors = {}
     for flag in (False, True):
-        ers = ErrorRegression(net, dataclasses.replace(config, proposals=flag), rep)
+        ers = ErrorRegression(net, config.replace(proposals=flag), rep)
         res = ers.run(seen_v, seen_m, steps=LENGTH - 1)
         errors[flag] = float(res.vision_error[:, cut + w :].mean())  # frames the window saw only primitive 2 for
         if flag:

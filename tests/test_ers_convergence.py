@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import copy
-import dataclasses
 import json
 
 import pytest
@@ -61,11 +60,11 @@ def test_a_criterion_that_never_fires_gives_the_fixed_iteration_result_exactly(t
     base = dict(window=3, iterations=4, lr=0.1, keep_moments=keep_moments, subspace={"motor": {"VS": 3}})
     base["start_intentions"] = {"motor": True}  # both extra kinds of leaves: z and the intention logits
     modality = ["vision", "motor", "both"]
-    fixed = ErrorRegression(net, ERSConfig(**base), sub).run(vision, motor, modality=modality)
-    off = ERSConfig(**base, stop_error=0.0, stop_improvement=0.0)
+    fixed = ErrorRegression(net, ERSConfig.from_mapping(base), sub).run(vision, motor, modality=modality)
+    off = ERSConfig.from_mapping(dict(**base, stop_error=0.0, stop_improvement=0.0))
     assert not off.stops_early
     assert_same(ErrorRegression(net, off, sub).run(vision, motor, modality=modality), fixed)
-    never = ERSConfig(**base, stop_error=1e-300)
+    never = ERSConfig.from_mapping(dict(**base, stop_error=1e-300))
     assert never.stops_early
     res = ErrorRegression(net, never, sub).run(vision, motor, modality=modality)
     assert_same(res, fixed)
@@ -121,13 +120,13 @@ def test_an_easy_window_stops_after_one_update(double, easy):
     net, vision, motor = double
     v, m = easy
     for modality in ("vision", "motor", "both"):
-        config = ERSConfig(window=3, iterations=10, lr=1e-6, modality=modality, stop_error=1e-8)
+        config = ERSConfig.from_mapping(dict(window=3, iterations=10, lr=1e-6, modality=modality, stop_error=1e-8))
         res = ErrorRegression(net, config).run(v, m)
         assert res.iterations[0, 0] == 0 and res.iterations[0, 1:].eq(1).all(), modality
         hard = ErrorRegression(net, config).run(vision[1:2], motor[1:2])
         assert hard.iterations[0, 1:].eq(10).all()  # a real sequence stays far above the threshold
         # The relative test alone is tested only from update k = 3 on.
-        relative = dataclasses.replace(config, stop_error=0.0, stop_improvement=0.01, stop_patience=3)
+        relative = config.replace(stop_error=0.0, stop_improvement=0.01, stop_patience=3)
         assert (ErrorRegression(net, relative).run(v, m).iterations[0, 1:] >= 3).all(), modality
 
 
@@ -136,9 +135,11 @@ def test_the_relative_test_stops_at_the_first_update_that_improved_too_little(do
     """The first window (t = 1, from the neutral start): E^(i) of its updates one by one, and the update
     count the criterion E^(i-k) - E^(i) <= tol E^(i-k) gives, against the run's."""
     net, vision, motor = double
-    config = ERSConfig(window=3, iterations=30, lr=0.1, modality="motor", stop_improvement=tol, stop_patience=k)
+    config = ERSConfig(
+        window=3, iterations=30, lr=0.1, modality="motor", extensions={"stop_improvement": tol, "stop_patience": k}
+    )
     res = ErrorRegression(net, config).run(vision[1:2], motor[1:2], steps=2)
-    one = ErrorRegression(net, dataclasses.replace(config, iterations=1, stop_improvement=0.0))
+    one = ErrorRegression(net, config.replace(iterations=1, stop_improvement=0.0))
     params = {x: u.requires_grad_(True) for x, u in net.neutral_initial_internal(1).items()}
     opt = torch.optim.Adam(list(params.values()), lr=0.1)
     w = one.modality_weights("motor", 1, vision)
@@ -160,7 +161,7 @@ def test_the_threshold_is_on_the_window_error_per_step(double):
     fixed = ErrorRegression(net, config).run(vision[:1], motor[:1], steps=6)
     per_step = fixed.window_error[0, 1:] / torch.tensor([1.0, 2.0, 3.0, 3.0, 3.0], dtype=torch.float64)
     threshold = float(per_step.median())  # some windows reach it after 30 updates, some not
-    res = ErrorRegression(net, dataclasses.replace(config, stop_error=threshold)).run(vision[:1], motor[:1], steps=6)
+    res = ErrorRegression(net, config.replace(stop_error=threshold)).run(vision[:1], motor[:1], steps=6)
     stopped = res.iterations[0, 1:] < 30
     assert bool(stopped.any()) and not bool(stopped.all())
     n = torch.tensor([1.0, 2.0, 3.0, 3.0, 3.0], dtype=torch.float64)
@@ -173,9 +174,11 @@ def test_at_least_one_update_always_runs(double):
     net, vision, motor = double
     for keep_moments in (False, True):
         base = dict(window=3, lr=0.1, keep_moments=keep_moments)
-        res = ErrorRegression(net, ERSConfig(**base, iterations=8, stop_error=1e9)).run(vision, motor)
+        res = ErrorRegression(net, ERSConfig.from_mapping(dict(**base, iterations=8, stop_error=1e9))).run(
+            vision, motor
+        )
         assert res.iterations[:, 0].eq(0).all() and res.iterations[:, 1:].eq(1).all()
-        one = ErrorRegression(net, ERSConfig(**base, iterations=1)).run(vision, motor)
+        one = ErrorRegression(net, ERSConfig.from_mapping(dict(**base, iterations=1))).run(vision, motor)
         assert_same(res, one)
 
 
@@ -190,10 +193,13 @@ def test_freezing_leaves_every_element_as_if_run_alone(double, easy, keep_moment
         window=3,
         iterations=12,
         lr=0.1,
-        keep_moments=keep_moments,
-        stop_error={"vision": 2.0, "motor": 0.04, "both": 2.5},
-        stop_improvement={"motor": 0.02, "vision": 0.01},
-        stop_patience=2,
+        extensions={
+            "keep_moments": keep_moments,
+            "stop_patience": 2,
+            "vision": {"stop_error": 2.0, "stop_improvement": 0.01},
+            "motor": {"stop_error": 0.04, "stop_improvement": 0.02},
+            "both": {"stop_error": 2.5},
+        },
     )
     modality = ["vision", "motor", "vision", "both"]
     v, m = vision[[0, 1, 2, 0]], motor[[0, 1, 2, 0]]
@@ -213,7 +219,7 @@ def test_freezing_leaves_every_element_as_if_run_alone(double, easy, keep_moment
 
 def test_stopping_needs_an_element_adam(double):
     net, vision, motor = double
-    ers = ErrorRegression(net, ERSConfig(window=3, iterations=3, stop_error=0.1))
+    ers = ErrorRegression(net, ERSConfig(window=3, iterations=3, extensions={"stop_error": 0.1}))
     params = {k: x.requires_grad_(True) for k, x in net.neutral_initial_internal(1).items()}
     assert isinstance(ers.make_optimizer(list(params.values())), ElementAdam)
     w = ers.modality_weights("vision", 1, vision)
@@ -233,24 +239,24 @@ def test_stopping_needs_an_element_adam(double):
 @pytest.mark.parametrize(
     "kwargs,key",
     [
-        ({"stop_error": -1.0}, "ers.stop_error"),
-        ({"stop_error": {"touch": 1.0}}, "ers.stop_error"),
-        ({"stop_error": {"motor": float("nan")}}, "ers.stop_error.motor"),
-        ({"stop_improvement": -0.1}, "ers.stop_improvement"),
-        ({"stop_improvement": "small"}, "ers.stop_improvement"),
-        ({"stop_patience": 0}, "ers.stop_patience"),
-        ({"stop_patience": 1.5}, "ers.stop_patience"),
-        ({"budget_ms": 0.0}, "ers.budget_ms"),
-        ({"budget_ms": -5.0}, "ers.budget_ms"),
+        ({"stop_error": -1.0}, "extensions.stop_error"),
+        ({"stop_error": {"touch": 1.0}}, "extensions.stop_error"),
+        ({"stop_error": {"motor": float("nan")}}, "extensions.motor.stop_error"),
+        ({"stop_improvement": -0.1}, "extensions.stop_improvement"),
+        ({"stop_improvement": "small"}, "extensions.stop_improvement"),
+        ({"stop_patience": 0}, "extensions.stop_patience"),
+        ({"stop_patience": 1.5}, "extensions.stop_patience"),
+        ({"budget_ms": 0.0}, "extensions.budget_ms"),
+        ({"budget_ms": -5.0}, "extensions.budget_ms"),
     ],
 )
 def test_config_validation(kwargs, key):
     with pytest.raises(ValueError, match=key):
-        ERSConfig(**kwargs)
+        ERSConfig.from_mapping(kwargs)
 
 
 def test_per_modality_values():
-    config = ERSConfig(stop_error={"motor": 0.5}, stop_improvement=0.1)
+    config = ERSConfig(extensions={"stop_improvement": 0.1, "motor": {"stop_error": 0.5}})
     assert config.stop_error_for("motor") == 0.5 and config.stop_error_for("vision") == 0.0
     assert config.stop_improvement_for("both") == 0.1 and config.stops_early
     assert not ERSConfig().stops_early and ERSConfig().budget_ms is None
@@ -273,7 +279,7 @@ def test_experiment2_reports_the_mean_iterations_of_the_ers_conditions():
         ers = CONDITIONS[condition][0] == "ers"
         assert (set(ERS_METRICS) <= set(fixed[condition])) == ers
     assert fixed["ers_vision"]["ers_iterations"] == 3.0
-    config = ERSConfig(window=2, iterations=6, stop_improvement=0.5, stop_patience=1)
+    config = ERSConfig(window=2, iterations=6, extensions={"stop_improvement": 0.5, "stop_patience": 1})
     scores, results = experiment2_scores(net, codec, batch, config, None, steps=6)
     for condition in ("ers_vision", "ers_motor"):
         mean = float(results[condition].iterations[:, 1:].double().mean())

@@ -15,9 +15,9 @@ from pvmdnn.evaluation import CONDITIONS, METRICS
 from pvmdnn.lightning_module import PVMDNNModule
 
 evaluate = load_script("evaluate")
-ERS = "{window: 4, iterations: 3, lr: 0.1, layers: {motor: [VS, PF, PM, PS]}, start_intentions: {motor: true}}"
+ERS = "{window: 4, iterations: 3, lr: 0.1, extensions: {motor: {layers: [VS, PF, PM, PS], start_intentions: true}}}"
 # the paper's ERS at the run's window, iterations and lr (the run's config is merged with it: say every key)
-PLAIN = "{window: 4, iterations: 3, lr: 0.1, layers: [VF, VM, VS, PF, PM, PS], start_intentions: false}"
+PLAIN = "{window: 4, iterations: 3, lr: 0.1, extensions: null}"
 RECOGNITION = "{vision: [VS, PS], motor: [PF, PM, PS]}"
 
 
@@ -61,13 +61,27 @@ def test_the_ablation_rows_are_the_plain_ers_each_extension_alone_and_all(first)
     plain = rows[evaluate.PLAIN]
     assert plain["ers"] == json.loads(json.dumps(dataclasses.asdict(ERSConfig(window=4, iterations=3, lr=0.1))))
     assert plain["recognition_layers"] == ["VS", "PS"]
-    for name, changed in (("layers", "layers"), ("start_intentions", "start_intentions")):
-        row = rows[f"paper + {name}"]
-        assert [k for k in plain["ers"] if row["ers"][k] != plain["ers"][k]] == [changed]
-        assert row["ers"][changed] == rows[evaluate.FULL]["ers"][changed]
+    full = ERSConfig.from_mapping(rows[evaluate.FULL]["ers"]).extensions_mapping()
+    assert full == {"motor": {"layers": ["VS", "PF", "PM", "PS"], "start_intentions": True}}
+    for name in ("layers", "start_intentions"):  # the paper's ERS plus one extension, as the run sets it
+        row = rows[f"paper + {name}"]["ers"]
+        assert {k: v for k, v in row.items() if k != "extensions"} == {
+            k: v for k, v in plain["ers"].items() if k != "extensions"
+        }
+        assert ERSConfig.from_mapping(row).extensions_mapping() == {"motor": {name: full["motor"][name]}}
     assert rows["paper + recognition_layers"]["ers"] == plain["ers"]
     assert rows["paper + recognition_layers"]["recognition_layers"] == json.loads(json.dumps(eval_layers()))
-    assert rows[evaluate.FULL]["ers"]["layers"]["motor"] == ["VS", "PF", "PM", "PS"]
+
+
+def test_a_record_of_the_flat_ers_layout_still_matches_its_settings():
+    """Records written before ERSConfig had its extensions object are not scored again on resume."""
+    flat = {"window": 4, "iterations": 3, "lr": 0.1, "layers": {"motor": ["VS", "PF", "PM", "PS"]}}
+    config = ERSConfig(window=4, iterations=3, lr=0.1, extensions={"motor": {"layers": ["VS", "PF", "PM", "PS"]}})
+    old = {"ers": flat, "steps": 6}
+    new = evaluate._plain({"ers": dataclasses.asdict(config), "steps": 6})
+    assert old != new and evaluate.comparable(old) == evaluate.comparable(new)
+    other = evaluate._plain({"ers": dataclasses.asdict(config.replace(window=5)), "steps": 6})
+    assert evaluate.comparable(other) != evaluate.comparable(old)
 
 
 def eval_layers() -> dict:

@@ -52,7 +52,7 @@ def stream(online, vision: torch.Tensor, motor: torch.Tensor, modality: str, ste
 @pytest.mark.parametrize("modality,option", list(itertools.product(("vision", "motor", "both"), OPTIONS)))
 def test_online_ers_gives_the_batch_runs_predictions(double, modality, option):
     net, vision, motor, sub = double
-    config = ERSConfig(window=3, iterations=4, lr=0.1, **OPTIONS[option])
+    config = ERSConfig.from_mapping(dict(window=3, iterations=4, lr=0.1, **OPTIONS[option]))
     steps = LENGTH  # W = 3: the window slides six times
     batch = ErrorRegression(net, config, sub).run(vision[:2], motor[:2], steps=steps, modality=modality, record="all")
     every = config.unobserved_first_input == "observation"
@@ -98,7 +98,7 @@ def test_the_unobserved_modality_is_never_read_after_frame_0(trained):  # noqa: 
 
 def test_reset_starts_a_new_sequence(trained):  # noqa: F811
     net, vision, motor = trained
-    online = OnlineERS(net, ERSConfig(window=2, iterations=2, keep_moments=True), "motor")
+    online = OnlineERS(net, ERSConfig(window=2, iterations=2, extensions={"keep_moments": True}), "motor")
     first = stream(online, vision[1:2], motor[1:2], "motor", 5)
     again = stream(online, vision[1:2], motor[1:2], "motor", 5)  # stream() resets
     for a, b in zip(first, again):
@@ -118,10 +118,10 @@ def test_bad_observations_get_clear_errors(trained):  # noqa: F811
         online.step(motor=motor[:1, 1])
     with pytest.raises(ValueError, match="modality"):
         OnlineERS(net, ERSConfig(), "touch")
-    with pytest.raises(ValueError, match="ers.budget_ms"):
+    with pytest.raises(ValueError, match="extensions.budget_ms"):
         OnlineERS(net, ERSConfig(), "vision", budget_ms=0.0)
     with pytest.raises(ValueError, match="StateSubspace.from_network"):  # an option whose inputs are missing
-        OnlineERS(net, ERSConfig(subspace={"VS": 2}), "motor")
+        OnlineERS(net, ERSConfig(extensions={"motor": {"subspace": {"VS": 2}}}), "motor")
     with torch.inference_mode(), pytest.raises(RuntimeError, match="inference_mode=False"):
         online.step(vision=vision[:1, 1])
     with pytest.raises(ValueError, match="batch_size"):

@@ -121,14 +121,12 @@ def test_report_script_writes_results_and_figures(run_dir, tmp_path):
             "--steps",
             "10",
             "--segment_starts",
-            "--model.init_args.ers.unoptimised_start",
-            "{vision: carry, motor: neutral}",  # an override of the run's config, as on the LightningCLI
-            "--model.init_args.ers.subspace",
-            "{motor: {VS: 2}}",  # taken from the training sequences, for the segment starts too
+            "--model.init_args.ers.extensions",  # an override of the run's config, as on the LightningCLI
+            "{vision: {unoptimised_start: carry}, motor: {unoptimised_start: neutral, subspace: {VS: 2}}}",
         ]
     )
     results = json.loads((tmp_path / "results.json").read_text())
-    assert results["ers"]["subspace"] == {"motor": {"VS": 2}}
+    assert results["ers"]["extensions"]["motor"]["subspace"] == {"VS": 2}  # from the training sequences
     assert set(results["experiment2"]) == set(CONDITIONS)
     assert set(results["replay"]) == {"replay", "primitive_mean"}
     assert results["replay"]["replay"]["joint_rmse_deg"] >= 0
@@ -148,7 +146,8 @@ def test_report_script_writes_results_and_figures(run_dir, tmp_path):
     assert set(results["segment_starts"][0]) == set(CONDITIONS) and " fresh" in md
     for fig in ("fig2b_joints.png", "fig2c_pca_VS.png", "fig3_ers_vision.png", "fig4_ers_vision.png"):
         assert fig in md and (tmp_path / fig).is_file()
-    assert results["ers"]["unoptimised_start"] == {"vision": "carry", "motor": "neutral"}
+    assert results["ers"]["extensions"]["vision"] == {"unoptimised_start": "carry"}
+    assert results["ers"]["extensions"]["motor"]["unoptimised_start"] == "neutral"
     dist = results["state_distances"]
     assert set(dist) == set(CONDITIONS) and set(dist["ers_motor"]) == {"VS", "PS", "PF"}
     assert all(d["steps"] > 0 and d["spread"] > 0 for d in dist["ers_vision"].values())

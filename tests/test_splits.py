@@ -187,7 +187,7 @@ def test_ers_evaluation_runs_the_models_own_ers_on_the_validation_split(tmp_path
     assert logged
     config = callback.config_for(module)
     assert (config.window, config.iterations) == (2, 3)
-    assert config.subspace == module.ers_config.subspace and config.layers == module.ers_config.layers
+    assert config.extensions == module.ers_config.extensions
     module.eval()
     val, train = dm.split_batch("val"), dm.training_batch()
     own = module.ers_scores(val, config, *module.ers_references(train, dm.sequence_info["gesture"], config), steps=6)

@@ -16,7 +16,6 @@ LightningCLI (e.g. ``--data.init_args.data_dir``).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import math
 import time
 from pathlib import Path
@@ -109,7 +108,7 @@ def ers_config_from(base, opts: argparse.Namespace):
             changes[key] = tuple(changes[key])
     if "subspace" in changes:
         changes["subspace"] = subspace_components(changes["subspace"])
-    return dataclasses.replace(base, **changes)
+    return base.replace(**changes)  # an extension flag holds for every condition
 
 
 def run_name(folder: Path) -> str:

@@ -41,23 +41,23 @@ Design choices (documented deviations / specifics):
   closed loop fed at that step), so nothing of the unobserved modality leaks in after frame 0.
   Frame 0 (the home position, shared by all primitives) is always taken from the observation.
   ``"observation"`` feeds the observed frame s for both modalities.
-* Optional, not in the paper (``ERSConfig.subspace``): a layer's U_s can be moved only along the
+* Optional, not in the paper (``extensions.subspace``): a layer's U_s can be moved only along the
   leading principal directions of its states in the training primitives' closed-loop runs
   (:class:`StateSubspace`), Adam updating the coordinates along them instead of the units:
-  U_s = U_s^warm + Σ_j z_j scale σ_j e_j; ``ERSConfig.subspace_prior`` adds a penalty pulling U_s
+  U_s = U_s^warm + Σ_j z_j scale σ_j e_j; ``extensions.subspace_prior`` adds a penalty pulling U_s
   towards the nearest of those training states.
-* Optional, not in the paper (``ERSConfig.start_intentions``): the windows at the sequence start
+* Optional, not in the paper (``extensions.start_intentions``): the windows at the sequence start
   can start from a softmax-weighted mean of the learned intentions (the training sequences'
   initial states) instead of the neutral u = 0, the weights' logits optimised with U_0.
-* Optional, not in the paper (``ERSConfig.proposals``): before its Adam updates a sliding window
+* Optional, not in the paper (``extensions.proposals``): before its Adam updates a sliding window
   (s > 0) can jump to a state along the training primitives' closed-loop runs, where that state
   explains the window's observations better than the warm start (:meth:`ErrorRegression.propose`);
   none while the window is as long as those runs.
-* Optional, not in the paper (``ERSConfig.stop_error``, ``stop_improvement``): convergence-aware ERS stops
+* Optional, not in the paper (``extensions.stop_error``, ``stop_improvement``): convergence-aware ERS stops
   an element's updates once its window error is low enough or no longer improves (at least one update,
   ``iterations`` the most); a stopped element is frozen (:class:`ElementAdam`) and left out of the
   window's later rollouts. ``ERSResult.iterations`` records the updates run.
-* Optional, not in the paper (``ERSConfig.budget_ms``): anytime ERS stops a time step's updates once its
+* Optional, not in the paper (``extensions.budget_ms``): anytime ERS stops a time step's updates once its
   wall-time budget is spent (at least one update), by an injectable clock.
 * :meth:`ErrorRegression.begin` / :meth:`ErrorRegression.advance` are one time step of the loop, shared by
   :meth:`ErrorRegression.run` and the streaming :class:`pvmdnn.online_ers.OnlineERS`.
@@ -79,7 +79,7 @@ import torch
 from torch import Tensor
 
 import pvmdnn.ers.repertoire as repertoire
-from pvmdnn.ers.config import ERSConfig, check_inputs, condition_names
+from pvmdnn.ers.config import PREFIX, ERSConfig, check_inputs, condition_names
 from pvmdnn.ers.repertoire import IntentionMixture, StateSubspace, SubspaceCoordinates
 from pvmdnn.network import LAYERS, PVMDNN, Rollout, State, context_activation, prediction_errors
 
@@ -128,7 +128,7 @@ class ERSResult:
         window_start: The window start s of each step, (T',) long. ``None`` for entrainment.
         final_window_initial: The optimised U_s of the last window, layer -> (B, *shape).
         proposal_accepted: Where the window jumped to a state of the repertoire
-            (``ERSConfig.proposals``), (B, T') bool; ``None`` for entrainment.
+            (``extensions.proposals``), (B, T') bool; ``None`` for entrainment.
         iterations: The Adam updates of each step's window, (B, T') long: ``ERSConfig.iterations``,
             or fewer where convergence-aware ERS stopped an element or the time budget ran out;
             0 at t = 0, where the window is empty. ``None`` for entrainment.
@@ -168,8 +168,8 @@ class ERSResult:
 class ElementAdam:
     """Adam over batched leaves (dim 0: batch element b) whose elements can be frozen one by one.
 
-    For convergence-aware ERS (``ERSConfig.stop_error``, ``stop_improvement``). Every leaf keeps a step
-    count per element, so an element frozen while others go on continues, under ``ERSConfig.keep_moments``,
+    For convergence-aware ERS (``extensions.stop_error``, ``stop_improvement``). Every leaf keeps a step
+    count per element, so an element frozen while others go on continues, under ``extensions.keep_moments``,
     exactly as if it had run alone. An update of every element is :class:`torch.optim.Adam`'s (its
     single-tensor path, the CPU default) element for element; a frozen element's state and moments stay
     as they are.
@@ -295,13 +295,13 @@ class ErrorRegression:
             :meth:`run` (``requires_grad`` is switched off and restored afterwards) and never
             modified.
         config: :class:`ERSConfig`.
-        subspace: The principal directions for ``config.subspace`` (e.g.
+        subspace: The principal directions for the config's ``subspace`` (e.g.
             :meth:`StateSubspace.from_network` on the training sequences); required when the
             config names a subspace, ignored otherwise.
         clock: Seconds, for ``config.budget_ms`` (injectable, e.g. a fake clock in tests).
 
     Raises:
-        ValueError: If ``config.subspace`` names layers or more components than ``subspace`` holds.
+        ValueError: If the config's ``subspace`` names layers or more components than ``subspace`` holds.
     """
 
     def __init__(
@@ -319,24 +319,27 @@ class ErrorRegression:
         if need:
             if subspace is None:
                 raise ValueError(
-                    f"ers.subspace {self.config.subspace} needs the training primitives' state subspace: pass "
+                    f"{PREFIX}.extensions subspace {need} needs the training primitives' state subspace: pass "
                     "subspace=StateSubspace.from_network(network, train_vision, train_motor, "
                     "config.subspace_components) to ErrorRegression"
                 )
             have = {k: d.shape[1] for k, d in subspace.directions.items()}
             short = {k: n for k, n in need.items() if have.get(k, 0) < n}
             if short:
-                raise ValueError(f"ers.subspace asks for {short} components; the StateSubspace holds {have}")
+                raise ValueError(
+                    f"{PREFIX}.extensions subspace asks for {short} components; the StateSubspace holds {have}"
+                )
             if self.config.subspace_prior > 0:
                 missing = [k for k in need if subspace.states is None or k not in subspace.states]
                 if missing:
                     raise ValueError(
-                        f"ers.subspace_prior needs the training states of {missing}; the StateSubspace holds none "
+                        f"{PREFIX}.extensions.subspace_prior needs the training states of {missing}; "
+                        "the StateSubspace holds none "
                         "(make it with StateSubspace.from_states or from_network)"
                     )
         if self.config.uses_proposals and (subspace is None or subspace.runs is None):
             raise ValueError(
-                "ers.proposals needs the training primitives' closed-loop runs: pass "
+                f"{PREFIX}.extensions proposals need the training primitives' closed-loop runs: pass "
                 "subspace=StateSubspace.from_network(network, train_vision, train_motor, "
                 "config.subspace_components, keep_runs=True) to ErrorRegression"
             )
@@ -367,11 +370,11 @@ class ErrorRegression:
         return w.contiguous()
 
     def layer_masks(self, w: Tensor, params: dict[str, Tensor], at_start: bool = False) -> dict[str, Tensor]:
-        """layer -> (B, 1, ...) 0/1: whether element b's condition optimises the layer (see ``ERSConfig.layers``).
+        """layer -> (B, 1, ...) 0/1: whether element b's condition optimises the layer (see ``extensions.layers``).
 
         Only the optimised layers that some element does not optimise; empty when one list of layers
         serves every condition (at the start too). ``at_start``: for a window that starts at s = 0
-        (``ERSConfig.start_layers``).
+        (``extensions.start_layers``).
         """
         optimised = set(self.config.optimised_layers)
         masks = self.optimised_masks(w, params, at_start)
@@ -381,7 +384,7 @@ class ErrorRegression:
         """layer -> (B, 1, ...) 0/1: whether element b's condition optimises the layer, for every layer.
 
         An element's condition follows from its (w_V, w_P): vision only, proprioception only, or both.
-        ``at_start``: for a window that starts at s = 0 (``ERSConfig.start_layers``).
+        ``at_start``: for a window that starts at s = 0 (``extensions.start_layers``).
         """
         cfg = self.config
         names = self.condition_names(w)
@@ -397,7 +400,7 @@ class ErrorRegression:
         """layer -> (B, 1, ...) 0/1, 0 where element b's window restarts the layer from u = 0.
 
         A layer restarts where the element's condition does not optimise it and its
-        ``ERSConfig.unoptimised_start`` is ``"neutral"``; only layers that some element restarts.
+        ``extensions.unoptimised_start`` is ``"neutral"``; only layers that some element restarts.
         """
         neutral = w.new_tensor([float(self.config.start_for(m) == "neutral") for m in self.condition_names(w)])
         out = {}
@@ -496,9 +499,9 @@ class ErrorRegression:
         """Up to ``config.iterations`` Adam updates of the window's initial states U_s (in place).
 
         Every element gets ``config.iterations`` updates unless convergence-aware ERS stops it earlier
-        (``ERSConfig.stop_error``, ``stop_improvement``: the test runs on the window error E^(i) of the
+        (``extensions.stop_error``, ``stop_improvement``: the test runs on the window error E^(i) of the
         states before update i, for i >= 1, so at least one update runs; a stopped element is frozen and
-        left out of the later rollouts) or the time budget is spent (``ERSConfig.budget_ms``: checked
+        left out of the later rollouts) or the time budget is spent (``extensions.budget_ms``: checked
         after each update against ``started``, every element stops).
 
         Args:
@@ -516,9 +519,9 @@ class ErrorRegression:
             coords: layer -> :class:`SubspaceCoordinates` (owned by ``optimizer`` too) for the layers
                 moved within their subspace; their result is folded into ``params`` and z reset to 0.
             mixture: The weights over the learned intentions (owned by ``optimizer`` too), for a
-                window at the sequence start (``ERSConfig.start_intentions``); they stay apart from
+                window at the sequence start (``extensions.start_intentions``); they stay apart from
                 ``params``, which hold U_0^free.
-            started: The clock's reading when the time step began, for ``ERSConfig.budget_ms``
+            started: The clock's reading when the time step began, for ``extensions.budget_ms``
                 (default: now).
 
         Returns:
@@ -535,7 +538,8 @@ class ErrorRegression:
         if stopping:
             if not isinstance(optimizer, ElementAdam):
                 raise TypeError(
-                    "ers.stop_error / ers.stop_improvement freeze elements one by one: pass an ElementAdam "
+                    f"{PREFIX}.extensions stop_error / stop_improvement freeze elements one by one: "
+                    "pass an ElementAdam "
                     f"(ErrorRegression.make_optimizer), not {type(optimizer).__name__}"
                 )
             names = self.condition_names(w)
@@ -593,7 +597,7 @@ class ErrorRegression:
                 raise ERSDivergenceError(
                     step,
                     f"ERS diverged at time step t={step} (window start s={start}), iteration {i}: "
-                    f"the Adam update failed ({exc}); lower ers.lr (now {cfg.lr})",
+                    f"the Adam update failed ({exc}); lower {PREFIX}.lr (now {cfg.lr})",
                 ) from exc
             count += active.long()
             if cfg.budget_ms is not None and (self.clock() - started) * 1000.0 >= cfg.budget_ms:
@@ -678,13 +682,13 @@ class ErrorRegression:
             params=params,
             coords=repertoire.subspace_coordinates(
                 cfg, self.subspace, w, params
-            ),  # layers moved within their subspace (ERSConfig.subspace)
+            ),  # layers moved within their subspace (extensions.subspace)
             mixture=repertoire.intention_mixture(
                 cfg, net, w, params
             ),  # weights over the learned intentions at s = 0, or None
             grad_masks=self.layer_masks(w, params),  # windows that slide (s > 0)
             start_masks=self.layer_masks(w, params, at_start=True),  # windows at the sequence start (s = 0)
-            # Layers restarted from neutral at every window start (ERSConfig.unoptimised_start): (B, 1, ...) 0/1.
+            # Layers restarted from neutral at every window start (extensions.unoptimised_start): (B, 1, ...) 0/1.
             restart=self.restart_masks(w, params),
             observed=observed,
             kept_first=observed if feed_prediction else torch.ones_like(observed),
@@ -732,7 +736,7 @@ class ErrorRegression:
         clean_m = torch.where(c.observed[:, 1, None], target_m, 0.0)  # (B, n, D, S)
         jumped = torch.zeros(batch, dtype=torch.bool, device=c.w.device)
         moved = False
-        if c.proposing is not None and s > 0 and n > 0:  # ERSConfig.proposals: jump to the repertoire?
+        if c.proposing is not None and s > 0 and n > 0:  # extensions.proposals: jump to the repertoire?
             c.first_v, c.first_m, jumped = self.propose(
                 c.params, c.first_v, c.first_m, s, clean_v, clean_m, c.w, c.proposing, c.kept_first, c.restart
             )
@@ -791,7 +795,7 @@ class ErrorRegression:
                 raise ERSDivergenceError(
                     t,
                     f"ERS diverged at time step t={t} (window start s={s}): non-finite "
-                    f"{', '.join(bad)}; lower ers.lr (now {cfg.lr}) or check the observations "
+                    f"{', '.join(bad)}; lower {PREFIX}.lr (now {cfg.lr}) or check the observations "
                     "for NaN/inf",
                 )
         c.prev = r

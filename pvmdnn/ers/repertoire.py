@@ -27,7 +27,7 @@ from dataclasses import dataclass, replace
 import torch
 from torch import Tensor
 
-from pvmdnn.ers.config import ERSConfig, check_inputs, condition_names
+from pvmdnn.ers.config import PREFIX, ERSConfig, check_inputs, condition_names
 from pvmdnn.network import LAYERS, PVMDNN, Rollout
 
 WindowError = Callable[[dict[str, Tensor], Tensor, Tensor, Tensor, Tensor, Tensor], Tensor]
@@ -35,7 +35,7 @@ WindowError = Callable[[dict[str, Tensor], Tensor, Tensor, Tensor, Tensor, Tenso
 
 @dataclass
 class StateSubspace:
-    """Principal directions of layers' internal states u, for ``ERSConfig.subspace``.
+    """Principal directions of layers' internal states u, for ``extensions.subspace``.
 
     Attributes:
         directions: layer -> (D, K) with D the layer's units (C·H·W for a map): column j is
@@ -43,9 +43,9 @@ class StateSubspace:
             their standard deviation σ_j along it, in decreasing σ_j (zero columns where the
             states span fewer than K directions).
         states: layer -> (M, D), the states the directions were taken from (for
-            ``ERSConfig.subspace_prior``); ``None`` when not kept.
+            ``extensions.subspace_prior``); ``None`` when not kept.
         runs: The closed-loop runs themselves, every layer's u recorded (``internal``; no ``activations``),
-            (N, T, ...) (for ``ERSConfig.proposals``); ``None`` when not kept.
+            (N, T, ...) (for ``extensions.proposals``); ``None`` when not kept.
     """
 
     directions: dict[str, Tensor]
@@ -67,7 +67,10 @@ class StateSubspace:
             x = internal[k].detach().flatten(2).flatten(0, 1)  # (N T, D)
             states[k] = x
             if n > x.shape[1]:
-                raise ValueError(f"ers.subspace: layer {k} has {x.shape[1]} units, fewer than the {n} components asked")
+                raise ValueError(
+                    f"{PREFIX}.extensions subspace: layer {k} has {x.shape[1]} units, "
+                    f"fewer than the {n} components asked"
+                )
             x = x - x.mean(0)
             _, sv, vh = torch.linalg.svd(x, full_matrices=False)  # vh: (r, D), r = min(N T, D)
             std = sv / math.sqrt(x.shape[0])
@@ -98,7 +101,7 @@ class StateSubspace:
             motor: Training softmax codes, (N, T, D, S) (only frame 0 is read).
             components: layer -> K (e.g. ``ERSConfig.subspace_components``).
             index: The learned initial state of each sequence, (N,); default 0..N-1.
-            keep_runs: Keep the runs, with every layer's u recorded, as ``runs`` (for ``ERSConfig.proposals``;
+            keep_runs: Keep the runs, with every layer's u recorded, as ``runs`` (for ``extensions.proposals``;
                 the activations v are dropped: proposals read only u and the predictions).
         """
         check_inputs(network, vision, motor)
@@ -116,14 +119,14 @@ class StateSubspace:
 
 @dataclass
 class SubspaceCoordinates:
-    """The coordinates ERS optimises for one layer moved within its subspace (``ERSConfig.subspace``).
+    """The coordinates ERS optimises for one layer moved within its subspace (``extensions.subspace``).
 
     Attributes:
         z: Leaf coordinates, (B, K), zero at every window start.
         inside: Whether element b moves this layer within the subspace, (B, 1, ...) bool.
         columns: 0/1 per element and coordinate, (B, K): the first K_b of them are used.
         directions: scale · σ_j e_j as columns, (D, K).
-        states: The layer's training states M_j for ``ERSConfig.subspace_prior``, (M, D); ``None`` without it.
+        states: The layer's training states M_j for ``extensions.subspace_prior``, (M, D); ``None`` without it.
         variance: Their total variance Σ_d Var(M)_d, a 0-d tensor; ``None`` without it.
     """
 
@@ -137,7 +140,7 @@ class SubspaceCoordinates:
 
 @dataclass
 class IntentionMixture:
-    """What ERS optimises to start from the learned intentions (``ERSConfig.start_intentions``).
+    """What ERS optimises to start from the learned intentions (``extensions.start_intentions``).
 
     Attributes:
         logits: Leaf logits α of the weights π = softmax(α), (B, N); zero (equal weights) at first.
@@ -158,7 +161,7 @@ class IntentionMixture:
 def subspace_coordinates(
     config: ERSConfig, subspace: StateSubspace | None, w: Tensor, params: dict[str, Tensor]
 ) -> dict[str, SubspaceCoordinates]:
-    """layer -> the coordinates z of the layers some element moves within its subspace (``ERSConfig.subspace``).
+    """layer -> the coordinates z of the layers some element moves within its subspace (``extensions.subspace``).
 
     Args:
         config: The ERS settings.
@@ -222,7 +225,7 @@ def start_states(
 
 
 def nearest_state_penalty(u: dict[str, Tensor], coords: dict[str, SubspaceCoordinates]) -> Tensor:
-    """Σ_layers min_j ||U_s - M_j||² / Σ_d Var(M)_d per element, (B,) (``ERSConfig.subspace_prior``).
+    """Σ_layers min_j ||U_s - M_j||² / Σ_d Var(M)_d per element, (B,) (``extensions.subspace_prior``).
 
     Zero for the elements that do not move a layer within its subspace.
     """
@@ -250,7 +253,7 @@ def propose(
     observed: Tensor,
     restart: dict[str, Tensor],
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """Jump U_s to a state of the learned repertoire where that lowers the window error (``ERSConfig.proposals``).
+    """Jump U_s to a state of the learned repertoire where that lowers the window error (``extensions.proposals``).
 
     The repertoire is ``runs`` (``StateSubspace.runs``): the training primitives' closed-loop runs, u_{i,j} the state
     after step j of primitive i's run, which predicted frame j+1. A window of n steps from
@@ -258,7 +261,7 @@ def propose(
 
     Args:
         runs: The training primitives' closed-loop runs, every layer's u recorded, (N, T, ...).
-        candidates: How many screened candidates to roll out (``ERSConfig.proposal_candidates``).
+        candidates: How many screened candidates to roll out (``extensions.proposal_candidates``).
         window_error: ``window_error(u, vision_in, motor_in, target_v, target_m, w)``: the window error E of a
             window started from U_s = u (layer -> (E', *shape)) with first inputs (E', 1, H, W), (E', 1, D, S),
             against targets (E', n, ...), per element (E',): the engine's rollout through the window.
