@@ -6,7 +6,7 @@
 
 Runs Experiment 2's ERS conditions on the run's test sequences (its own ERS settings, with the window,
 iterations and criteria from the command line), once with the fixed ``iterations`` and once per criterion,
-each with Adam's moments reset at every step and kept across steps (``ers.keep_moments``), and prints per
+each with Adam's moments reset at every step and kept across steps (``ers.extensions.keep_moments``), and prints per
 setting the mean Adam updates per time step, the recall scores (joint RMSE from vision, frame MSE from the
 joints), recognition and the wall time. Entrainment is run once, as the baseline of the scores.
 """

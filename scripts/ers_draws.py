@@ -8,7 +8,7 @@ Prints, for each file and as mean ± standard deviation over the files, ``vision
 and the two entrainment baselines, beside the yardsticks ``primitive_mean`` and ``replay`` (see
 :func:`pvmdnn.evaluation.replay_scores`; labelled files only) and ``own_mean_frame`` (the scored frames'
 own mean frame at every step), and Experiment 1 on the training sequences. ``--layers`` takes
-the ``ers.layers`` mapping as YAML/JSON (e.g. ``'{vision: [VF, VM, VS, PS], motor: [PF, PM, PS, VS]}'``).
+the per-condition layers (``ers.extensions.<condition>.layers``) as a YAML mapping/JSON (e.g. ``'{vision: [VF, VM, VS, PS], motor: [PF, PM, PS, VS]}'``).
 Other ``--key value`` arguments go to the CLI (e.g. ``--data.init_args.codec_width``).
 """
 
@@ -47,7 +47,7 @@ def parse(argv: list[str] | None) -> tuple[argparse.Namespace, list[str]]:
     p.add_argument("--iterations", type=int, default=50)
     p.add_argument("--lr", type=float, default=0.1)
     p.add_argument("--steps", type=int, default=None, help="ERS steps per sequence (default: all)")
-    p.add_argument("--layers", type=yaml.safe_load, default=None, help="ers.layers (YAML)")
+    p.add_argument("--layers", type=yaml.safe_load, default=None, help="condition -> layers (YAML)")
     p.add_argument("--out", default=None, help="write the scores as JSON here")
     return p.parse_known_args(argv)
 

@@ -120,7 +120,7 @@ def compare_grid(model) -> dict[str, Row]:
 GRIDS: dict[str, dict[str, Row] | Callable[[Any], dict[str, Row]]] = {
     "ablation": ablation_grid,
     # trainer.test's time against its scores at the paper's window: fixed iterations and the convergence test
-    # (ers.stop_improvement over ers.stop_patience = 5 updates, at most 50), cheapest rows first
+    # (ers.extensions.stop_improvement over stop_patience = 5 updates, at most 50), cheapest rows first
     "iterations": {
         "W = 30, 10 iterations": {"window": 30, "iterations": 10},
         "W = 30, ≤ 50, stop at 5 %": {"window": 30, "iterations": 50, "stop_improvement": 0.05},

@@ -101,7 +101,7 @@ def test_ers_script_passes_layers_and_start_layers(run_dir, tmp_path):
     assert run("--proposals")["vision_mse"] != run()["vision_mse"]  # sliding windows jump to the repertoire
     with pytest.raises(ValueError, match="LAYER:K"):
         run("--subspace", "VS")
-    with pytest.raises(ValueError, match="ers.subspace"):
+    with pytest.raises(ValueError, match="ers.extensions.subspace"):
         run("--subspace", "VX:2")
 
 

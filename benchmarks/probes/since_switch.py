@@ -6,7 +6,7 @@ segment and, for the segments after the first, in bins of steps since the segmen
 From the repository root, after ``make fit``::
 
     MUJOCO_GL=egl OMP_NUM_THREADS=1 .venv/bin/python benchmarks/probes/since_switch.py \
-        runs/quick/version_0 best-epoch=645.ckpt [--model.init_args.ers.proposals '{motor: false}']
+        runs/quick/version_0 best-epoch=645.ckpt [--model.init_args.ers.extensions.motor.proposals false]
 
 (about 6 minutes alone on the 2-core machine). ``--npz FILE`` also saves the per-step errors.
 """

@@ -15,7 +15,7 @@ scores, Fig. 3 and Fig. 4 analogues. ERS uses the run's ``model.init_args.ers`` 
 ``trainer.test`` scored with) over its ``model.init_args.test_steps``; each ERS flag overrides one
 key. Other arguments override the run's config.yaml as on the LightningCLI, e.g.
 ``--data.init_args.time_jitter 0`` (test sequences without the time warp) or
-``--model.init_args.ers.unoptimised_start '{vision: carry, motor: neutral}'``.
+``--model.init_args.ers.extensions '{motor: {unoptimised_start: neutral}}'``.
 """
 
 from __future__ import annotations
