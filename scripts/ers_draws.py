@@ -8,7 +8,8 @@ Prints, for each file and as mean ± standard deviation over the files, ``vision
 and the two entrainment baselines, beside the yardsticks ``primitive_mean`` and ``replay`` (see
 :func:`pvmdnn.evaluation.replay_scores`; labelled files only) and ``own_mean_frame`` (the scored frames'
 own mean frame at every step), and Experiment 1 on the training sequences. ``--layers`` takes
-the per-condition layers (``ers.extensions.<condition>.layers``) as a YAML mapping/JSON (e.g. ``'{vision: [VF, VM, VS, PS], motor: [PF, PM, PS, VS]}'``).
+the per-condition layers (``ers.extensions.<condition>.layers``) as a YAML/JSON mapping (e.g.
+``'{vision: [VF, VM, VS, PS], motor: [PF, PM, PS, VS]}'``).
 Other ``--key value`` arguments go to the CLI (e.g. ``--data.init_args.codec_width``).
 """
 
