@@ -152,7 +152,8 @@ def test_report_script_writes_results_and_figures(run_dir, tmp_path):
     assert set(dist) == set(CONDITIONS) and set(dist["ers_motor"]) == {"VS", "PS", "PF"}
     assert all(d["steps"] > 0 and d["spread"] > 0 for d in dist["ers_vision"].values())
     assert "state_distances" in md and "| entrain_motor |" in md
-    assert "unoptimised_start '{vision: carry, motor: neutral}'" in md  # the page's command can be pasted as is
+    pasted = "extensions '{vision: {unoptimised_start: carry}, motor: {unoptimised_start: neutral, subspace: {VS: 2}}}'"
+    assert pasted in md  # the page's command can be pasted as is
     assert set(results["intention_ablation"]) == {"VF", "VM", "VS", "PF", "PM", "PS"}
     over = results["pca"]["PS"]["silhouette_over_time"]
     assert over["0"] == pytest.approx(results["pca"]["PS"]["silhouette"])  # u^0: Fig. 2c's number

@@ -35,6 +35,7 @@ from callbacks.initial_state_pca import initial_state_pca, pca_figure, silhouett
 from pvmdnn.checkpointing import load_weights
 from pvmdnn.cli import PVMDNNCLI, ArgumentParser, find_checkpoint, run_script
 from pvmdnn.commands.ers import add_ers_flags, ers_config_from, run_name
+from pvmdnn.ers import MODALITIES
 from pvmdnn.evaluation import (
     CONDITIONS,
     coupling_scores,
@@ -450,6 +451,7 @@ def main(argv: list[str] | None = None) -> dict:
         "window": config.window,
         "iterations": config.iterations,
         "lr": config.lr,
+        "layers": {m: list(config.layers_for(m)) for m in MODALITIES},  # as each condition resolves them
         "extensions": config.extensions_mapping(),
         "steps": ers_steps,
         "seconds": time.perf_counter() - start,
