@@ -739,3 +739,36 @@ def test_proposals_recall_the_frames_of_a_primitive_that_starts_mid_sequence(tra
             assert not bool(res.proposal_accepted[:, : w + 1].any())  # no proposals while the window starts at 0
             assert bool(res.proposal_accepted.any())
     assert errors[True] < 0.5 * errors[False]
+
+
+@pytest.mark.parametrize(
+    "extensions,key",
+    [
+        ({"motor": {"subspace": {"PM": 0}}}, r"model\.ers\.extensions\.motor\.subspace\.PM"),
+        ({"vision": {"layers": ["VX"]}}, r"model\.ers\.extensions\.vision\.layers"),
+        ({"touch": {"layers": ["VS"]}}, r"model\.ers\.extensions: unknown keys \['touch'\]"),
+        ({"motor": {"window": 3}}, r"model\.ers\.extensions\.motor: unknown keys \['window'\]"),
+        ({"motor": {"layers": ["PS"], "start_layers": ["VS"]}}, r"model\.ers\.extensions\.motor\.start_layers"),
+        ({"layers": ["PS"], "motor": {"subspace": {"VS": 2}}}, r"model\.ers\.extensions\.motor\.subspace"),
+        ({"subspace_prior": 1.0}, r"model\.ers\.extensions\.subspace_prior"),
+        ({"budget_ms": -1.0}, r"model\.ers\.extensions\.budget_ms"),
+        ("fast", r"model\.ers\.extensions must be a mapping"),
+    ],
+)
+def test_extensions_validation_names_the_key_path(extensions, key):
+    with pytest.raises(ValueError, match=key):
+        ERSConfig(extensions=extensions)
+
+
+def test_a_condition_block_wins_over_the_extensions_level_and_replace_sets_every_condition():
+    config = ERSConfig(extensions={"proposals": True, "layers": ["VS", "PS"], "vision": {"proposals": False}})
+    assert [config.proposals_for(m) for m in ("vision", "motor", "both")] == [False, True, True]
+    assert config.layers_for("vision") == ("VS", "PS") and config.start_layers_for("motor") == ("VS", "PS")
+    assert ERSConfig().resolved() == ERSConfig(extensions={}).resolved()  # an empty block is the paper's ERS
+    everywhere = config.replace(proposals=False)  # one value: every condition, the blocks' values dropped
+    assert not everywhere.uses_proposals and everywhere.extensions.vision.proposals is None
+    per = config.replace(proposals={"motor": True})  # the flat layout's mapping: the conditions named, else off
+    assert [per.proposals_for(m) for m in ("vision", "motor", "both")] == [False, True, False]
+    assert per.replace(window=7).window == 7 and config.extensions.proposals is True  # copies, not in place
+    with pytest.raises(TypeError):
+        config.replace(windows=3)
