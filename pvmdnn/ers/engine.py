@@ -41,6 +41,9 @@ Design choices (documented deviations / specifics):
   closed loop fed at that step), so nothing of the unobserved modality leaks in after frame 0.
   Frame 0 (the home position, shared by all primitives) is always taken from the observation.
   ``"observation"`` feeds the observed frame s for both modalities.
+Every option beyond the paper is a key of ``ERSConfig.extensions`` (:mod:`pvmdnn.ers.config`), off by
+default; the subspace, intention and proposal code lives in :mod:`pvmdnn.ers.repertoire`, which this loop calls:
+
 * Optional, not in the paper (``extensions.subspace``): a layer's U_s can be moved only along the
   leading principal directions of its states in the training primitives' closed-loop runs
   (:class:`StateSubspace`), Adam updating the coordinates along them instead of the units:
@@ -51,7 +54,7 @@ Design choices (documented deviations / specifics):
   initial states) instead of the neutral u = 0, the weights' logits optimised with U_0.
 * Optional, not in the paper (``extensions.proposals``): before its Adam updates a sliding window
   (s > 0) can jump to a state along the training primitives' closed-loop runs, where that state
-  explains the window's observations better than the warm start (:meth:`ErrorRegression.propose`);
+  explains the window's observations better than the warm start (:func:`pvmdnn.ers.repertoire.propose`);
   none while the window is as long as those runs.
 * Optional, not in the paper (``extensions.stop_error``, ``stop_improvement``): convergence-aware ERS stops
   an element's updates once its window error is low enough or no longer improves (at least one update,
