@@ -41,6 +41,7 @@ Design choices (documented deviations / specifics):
   closed loop fed at that step), so nothing of the unobserved modality leaks in after frame 0.
   Frame 0 (the home position, shared by all primitives) is always taken from the observation.
   ``"observation"`` feeds the observed frame s for both modalities.
+
 Every option beyond the paper is a key of ``ERSConfig.extensions`` (:mod:`pvmdnn.ers.config`), off by
 default; the subspace, intention and proposal code lives in :mod:`pvmdnn.ers.repertoire`, which this loop calls:
 
