@@ -164,7 +164,9 @@ def upgrade_run_config(config: dict, where: str = "the run's config.yaml") -> bo
 
     ``data.init_args.seed`` (the ERS sequences' seed) is now ``val_seed`` (the validation draw); the removed
     training aids ``model.init_args.fast_reset`` and ``sequence_chain`` are dropped where they are 0
-    (:func:`pvmdnn.aids.drop_removed_aids`).
+    (:func:`pvmdnn.aids.drop_removed_aids`); ``model.init_args.ers`` in the flat layout (every option beside
+    ``window``, e.g. ``layers: {motor: [...]}``) is rewritten into :class:`~pvmdnn.ers.ERSConfig`'s: the
+    paper's settings and one ``extensions`` object (:func:`pvmdnn.ers.config.upgrade_mapping`).
 
     Args:
         config: The parsed ``config.yaml``.
@@ -177,12 +179,17 @@ def upgrade_run_config(config: dict, where: str = "the run's config.yaml") -> bo
         ValueError: A removed aid is on (non-zero): this version cannot reproduce the run's training.
     """
     from pvmdnn.aids import drop_removed_aids
+    from pvmdnn.ers.config import LEGACY_KEYS, upgrade_mapping
 
     model = (config.get("model") or {}).get("init_args") or {}
     changed = drop_removed_aids(model, where)
     init = (config.get("data") or {}).get("init_args") or {}
     if "seed" in init:
         init["val_seed"] = init.pop("seed")
+        changed = True
+    ers = model.get("ers")
+    if isinstance(ers, dict) and any(k in ers for k in LEGACY_KEYS):
+        model["ers"] = upgrade_mapping(ers)
         changed = True
     return changed
 

@@ -36,21 +36,26 @@ EXTENSIONS = {
         "loss_reduction",
         "lateral_timing",
     },
-    "ers": {
+    "ers": {"extensions"},
+    # every key of model.init_args.ers.extensions (and of its condition blocks) is beyond the paper
+    "ers.extensions": {
         "layers",
-        "unoptimised_start",
         "start_layers",
+        "unoptimised_start",
         "subspace",
-        "subspace_scale",
-        "subspace_prior",
         "start_intentions",
         "proposals",
-        "proposal_candidates",
         "stop_error",
         "stop_improvement",
+        "vision",
+        "motor",
+        "both",
+        "subspace_scale",
+        "subspace_prior",
+        "proposal_candidates",
+        "keep_moments",
         "stop_patience",
         "budget_ms",
-        "keep_moments",
     },
 }
 SKIP = {"self", "args", "kwargs"}
@@ -105,6 +110,9 @@ def rows_of(
 ) -> list[str]:
     """One table row per argument of ``cls``; ``more`` are classes whose ``Args:`` document some of them."""
     docs = {k: v for c in more for k, v in docstring_args(c).items()}
+    for base in reversed(cls.__mro__):  # a dataclass's inherited fields are documented by its base
+        if "__doc__" in vars(base) and base is not object:
+            docs |= docstring_args(base)
     docs |= docstring_args(cls) | docstring_args(cls.__init__)
     rows = []
     if dataclasses.is_dataclass(cls):
@@ -131,6 +139,7 @@ def build() -> str:
     from pvmdnn.aids import TrainingAids
     from pvmdnn.config import ProprioceptivePathwayConfig, VisualPathwayConfig
     from pvmdnn.ers import ERSConfig
+    from pvmdnn.ers.config import ConditionExtensions, ERSExtensions
     from pvmdnn.lightning_module import PVMDNNModule
 
     head = "| key | default | paper / extension | meaning |\n| --- | --- | --- | --- |"
@@ -162,6 +171,22 @@ def build() -> str:
         "",
         head,
         *rows_of(ERSConfig, "ers.", "ers"),
+        "",
+        "#### `model.init_args.ers.extensions` (`pvmdnn.ers.config.ERSExtensions`)",
+        "",
+        "Everything beyond the paper's ERS, `null` by default (none). A per-condition key set here holds for every",
+        "condition; a condition's block below sets it for that condition alone.",
+        "",
+        head,
+        *rows_of(ERSExtensions, "ers.extensions.", "ers.extensions"),
+        "",
+        "#### `model.init_args.ers.extensions.{vision,motor,both}` (`pvmdnn.ers.config.ConditionExtensions`)",
+        "",
+        "One condition's extensions (ERS on vision, on the joints, on both); a key left `null` takes the",
+        "`extensions` level's value, else the paper's.",
+        "",
+        head,
+        *rows_of(ConditionExtensions, "ers.extensions.<condition>.", "ers.extensions"),
         "",
         "## The data: `data.init_args`",
         "",

@@ -8,7 +8,8 @@ Prints, for each file and as mean ± standard deviation over the files, ``vision
 and the two entrainment baselines, beside the yardsticks ``primitive_mean`` and ``replay`` (see
 :func:`pvmdnn.evaluation.replay_scores`; labelled files only) and ``own_mean_frame`` (the scored frames'
 own mean frame at every step), and Experiment 1 on the training sequences. ``--layers`` takes
-the ``ers.layers`` mapping as YAML/JSON (e.g. ``'{vision: [VF, VM, VS, PS], motor: [PF, PM, PS, VS]}'``).
+the per-condition layers (``ers.extensions.<condition>.layers``) as a YAML/JSON mapping (e.g.
+``'{vision: [VF, VM, VS, PS], motor: [PF, PM, PS, VS]}'``).
 Other ``--key value`` arguments go to the CLI (e.g. ``--data.init_args.codec_width``).
 """
 
@@ -30,7 +31,7 @@ import torch  # noqa: E402
 from datamodules.sequence_datamodule import SequenceDataset  # noqa: E402
 from pvmdnn.checkpointing import load_weights  # noqa: E402
 from pvmdnn.cli import PVMDNNCLI  # noqa: E402
-from pvmdnn.ers import ERSConfig  # noqa: E402
+from pvmdnn.ers import MODALITIES, ERSConfig  # noqa: E402
 from pvmdnn.evaluation import (  # noqa: E402
     _condition_scores,
     experiment2_scores,
@@ -47,7 +48,7 @@ def parse(argv: list[str] | None) -> tuple[argparse.Namespace, list[str]]:
     p.add_argument("--iterations", type=int, default=50)
     p.add_argument("--lr", type=float, default=0.1)
     p.add_argument("--steps", type=int, default=None, help="ERS steps per sequence (default: all)")
-    p.add_argument("--layers", type=yaml.safe_load, default=None, help="ers.layers (YAML)")
+    p.add_argument("--layers", type=yaml.safe_load, default=None, help="condition -> layers (YAML)")
     p.add_argument("--out", default=None, help="write the scores as JSON here")
     return p.parse_known_args(argv)
 
@@ -70,8 +71,8 @@ def main(argv: list[str] | None = None) -> dict:
     load_weights(cli.model, cli.config["ckpt_path"])
     model, dm = cli.model.eval(), cli.datamodule
     net, codec = model.network, dm.codec  # the data's codec (fitted where the file has none)
-    extra = {"layers": {k: tuple(v) for k, v in opts.layers.items()}} if opts.layers else {}
-    config = ERSConfig(window=opts.window, iterations=opts.iterations, lr=opts.lr, **extra)
+    extra = {m: {"layers": list(v)} for m, v in opts.layers.items()} if opts.layers else None
+    config = ERSConfig(window=opts.window, iterations=opts.iterations, lr=opts.lr, extensions=extra)
     train = dm.training_batch()
     exp1, _ = generation_scores(net, codec, train)
     targets = recognition_targets(net, train, dm.sequence_info["gesture"])
@@ -114,7 +115,7 @@ def main(argv: list[str] | None = None) -> dict:
     )
     print(
         f"over {len(pooled)} draws, W={config.window}, {config.iterations} iterations, lr {config.lr}, "
-        f"steps {opts.steps}, layers {config.layers}:"
+        f"steps {opts.steps}, layers {dict((m, config.layers_for(m)) for m in MODALITIES)}:"
     )
     for c, m in summary.items():
         print(f"  {c:<16}" + "  ".join(f"{k} {mu:.4f} ± {sd:.4f}" for k, (mu, sd) in m.items()))

@@ -101,7 +101,7 @@ def test_ers_script_passes_layers_and_start_layers(run_dir, tmp_path):
     assert run("--proposals")["vision_mse"] != run()["vision_mse"]  # sliding windows jump to the repertoire
     with pytest.raises(ValueError, match="LAYER:K"):
         run("--subspace", "VS")
-    with pytest.raises(ValueError, match="ers.subspace"):
+    with pytest.raises(ValueError, match="ers.extensions.subspace"):
         run("--subspace", "VX:2")
 
 
@@ -121,14 +121,12 @@ def test_report_script_writes_results_and_figures(run_dir, tmp_path):
             "--steps",
             "10",
             "--segment_starts",
-            "--model.init_args.ers.unoptimised_start",
-            "{vision: carry, motor: neutral}",  # an override of the run's config, as on the LightningCLI
-            "--model.init_args.ers.subspace",
-            "{motor: {VS: 2}}",  # taken from the training sequences, for the segment starts too
+            "--model.init_args.ers.extensions",  # an override of the run's config, as on the LightningCLI
+            "{vision: {unoptimised_start: carry}, motor: {unoptimised_start: neutral, subspace: {VS: 2}}}",
         ]
     )
     results = json.loads((tmp_path / "results.json").read_text())
-    assert results["ers"]["subspace"] == {"motor": {"VS": 2}}
+    assert results["ers"]["extensions"]["motor"]["subspace"] == {"VS": 2}  # from the training sequences
     assert set(results["experiment2"]) == set(CONDITIONS)
     assert set(results["replay"]) == {"replay", "primitive_mean"}
     assert results["replay"]["replay"]["joint_rmse_deg"] >= 0
@@ -148,12 +146,14 @@ def test_report_script_writes_results_and_figures(run_dir, tmp_path):
     assert set(results["segment_starts"][0]) == set(CONDITIONS) and " fresh" in md
     for fig in ("fig2b_joints.png", "fig2c_pca_VS.png", "fig3_ers_vision.png", "fig4_ers_vision.png"):
         assert fig in md and (tmp_path / fig).is_file()
-    assert results["ers"]["unoptimised_start"] == {"vision": "carry", "motor": "neutral"}
+    assert results["ers"]["extensions"]["vision"] == {"unoptimised_start": "carry"}
+    assert results["ers"]["extensions"]["motor"]["unoptimised_start"] == "neutral"
     dist = results["state_distances"]
     assert set(dist) == set(CONDITIONS) and set(dist["ers_motor"]) == {"VS", "PS", "PF"}
     assert all(d["steps"] > 0 and d["spread"] > 0 for d in dist["ers_vision"].values())
     assert "state_distances" in md and "| entrain_motor |" in md
-    assert "unoptimised_start '{vision: carry, motor: neutral}'" in md  # the page's command can be pasted as is
+    pasted = "extensions '{vision: {unoptimised_start: carry}, motor: {unoptimised_start: neutral, subspace: {VS: 2}}}'"
+    assert pasted in md  # the page's command can be pasted as is
     assert set(results["intention_ablation"]) == {"VF", "VM", "VS", "PF", "PM", "PS"}
     over = results["pca"]["PS"]["silhouette_over_time"]
     assert over["0"] == pytest.approx(results["pca"]["PS"]["silhouette"])  # u^0: Fig. 2c's number

@@ -15,7 +15,7 @@ scores, Fig. 3 and Fig. 4 analogues. ERS uses the run's ``model.init_args.ers`` 
 ``trainer.test`` scored with) over its ``model.init_args.test_steps``; each ERS flag overrides one
 key. Other arguments override the run's config.yaml as on the LightningCLI, e.g.
 ``--data.init_args.time_jitter 0`` (test sequences without the time warp) or
-``--model.init_args.ers.unoptimised_start '{vision: carry, motor: neutral}'``.
+``--model.init_args.ers.extensions '{motor: {unoptimised_start: neutral}}'``.
 """
 
 from __future__ import annotations
@@ -35,6 +35,7 @@ from callbacks.initial_state_pca import initial_state_pca, pca_figure, silhouett
 from pvmdnn.checkpointing import load_weights
 from pvmdnn.cli import PVMDNNCLI, ArgumentParser, find_checkpoint, run_script
 from pvmdnn.commands.ers import add_ers_flags, ers_config_from, run_name
+from pvmdnn.ers import MODALITIES
 from pvmdnn.evaluation import (
     CONDITIONS,
     coupling_scores,
@@ -450,12 +451,8 @@ def main(argv: list[str] | None = None) -> dict:
         "window": config.window,
         "iterations": config.iterations,
         "lr": config.lr,
-        "layers": config.layers if isinstance(config.layers, dict) else list(config.layers),
-        "unoptimised_start": config.unoptimised_start,
-        "subspace": config.subspace,
-        "subspace_scale": config.subspace_scale,
-        "subspace_prior": config.subspace_prior,
-        "start_intentions": config.start_intentions,
+        "layers": {m: list(config.layers_for(m)) for m in MODALITIES},  # as each condition resolves them
+        "extensions": config.extensions_mapping(),
         "steps": ers_steps,
         "seconds": time.perf_counter() - start,
         "test_sequences": int(test["vision"].shape[0]),
