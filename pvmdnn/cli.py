@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
+from lightning.pytorch.utilities import rank_zero_info
 from lightning.pytorch.utilities.exceptions import MisconfigurationException
 
 # Sizes that the data decides, linked into the model instead of being written twice.
@@ -267,6 +268,8 @@ class PVMDNNCLI(LightningCLI):
         super().__init__(*args, parser_kwargs=parser_kwargs, **kwargs)
 
     def parse_arguments(self, parser: LightningArgumentParser, args: Any) -> None:
+        if args is None or isinstance(args, (list, tuple)):
+            args = self._upgraded_config_args(list(sys.argv[1:] if args is None else args))
         try:
             super().parse_arguments(parser, args)
         except argparse.ArgumentError as e:  # jsonargparse with exit_on_error=False
@@ -314,10 +317,47 @@ class PVMDNNCLI(LightningCLI):
             return None
         return Path(init.save_dir) / (init.get("name") or "lightning_logs")
 
+    def _upgraded_config_args(self, args: list[str]) -> list[str]:
+        """``args`` with each ``--config`` file of an earlier version replaced by an upgraded copy.
+
+        A run folder's saved ``config.yaml`` written by an earlier version (see :func:`upgrade_run_config`)
+        is read through a rewritten copy in a temporary folder; the file itself is never changed, and
+        ``--ckpt_path best`` / ``last`` still look in its own folder.
+        """
+        import tempfile
+
+        import yaml
+
+        self._config_origins: dict[str, Path] = {}
+        out = list(args)
+        for i, arg in enumerate(args):
+            inline = arg.startswith("--config=")
+            if not (inline or (arg == "--config" and i + 1 < len(args))):
+                continue
+            value = arg.split("=", 1)[1] if inline else args[i + 1]
+            path = Path(value)
+            try:
+                cfg = yaml.safe_load(path.read_text()) if path.is_file() else None
+            except (OSError, yaml.YAMLError):
+                continue  # the parser names the file and the problem
+            if not isinstance(cfg, dict) or not upgrade_run_config(cfg, str(path)):
+                continue
+            copy = Path(tempfile.mkdtemp(prefix="pvmdnn_config_")) / path.name
+            copy.write_text(yaml.safe_dump(cfg, sort_keys=False))
+            self._config_origins[str(copy)] = path
+            rank_zero_info(f"{path}: written by an earlier version; read with its keys upgraded (file unchanged)")
+            if inline:
+                out[i] = f"--config={copy}"
+            else:
+                out[i + 1] = str(copy)
+        return out
+
     def run_folders(self) -> list[Path]:
         """Where ``--ckpt_path best`` / ``last`` of a scoring command looks: the folders of the
         ``--config`` files (the last first), then the newest ``version_*`` of the configured logger."""
-        folders = [Path(str(c)).parent for c in reversed(self.config.get("config") or [])]
+        origins = getattr(self, "_config_origins", {})
+        configs = [origins.get(str(c), Path(str(c))) for c in reversed(self.config.get("config") or [])]
+        folders = [c.parent for c in configs]
         root = self.logger_root()
         if root is not None:
             folders += sorted(root.glob("version_*"), key=lambda p: p.stat().st_mtime, reverse=True)

@@ -95,11 +95,16 @@ QUICK_FLAT_ERS = {
 
 def quick_ers():
     """quick.yaml's ERS as the LightningCLI parses and instantiates it (``model.init_args.ers``)."""
+
+    return instantiate_ers(parse("quick.yaml").model.init_args.ers)
+
+
+def instantiate_ers(ers):
+    """A parsed ``model.init_args.ers`` as the LightningCLI instantiates it."""
     from jsonargparse import ArgumentParser
 
     from pvmdnn.ers import ERSConfig
 
-    ers = parse("quick.yaml").model.init_args.ers
     p = ArgumentParser()
     p.add_argument("--ers", type=ERSConfig)
     return p.instantiate_classes(p.parse_object({"ers": ers.as_dict() if hasattr(ers, "as_dict") else ers})).ers
@@ -136,3 +141,25 @@ def test_the_flat_layout_of_earlier_versions_resolves_to_the_same_settings():
     old = ERSConfig.__new__(ERSConfig)
     old.__setstate__({**QUICK_FLAT_ERS, "keep_moments": False, "budget_ms": None})
     assert old.resolved() == new.resolved()
+
+
+def test_a_saved_config_of_an_earlier_version_is_read_upgraded_and_left_unchanged(tmp_path):
+    """``pvmdnn-test --config runs/<old run>/config.yaml``: the flat ``ers`` and the old ``seed`` key are read
+    through an upgraded copy; the run's own file is not rewritten and ``best`` / ``last`` still look beside it."""
+    import yaml
+
+    cfg = yaml.safe_load((ROOT / "configs" / "quick.yaml").read_text())
+    cfg["model"]["init_args"]["ers"] = dict(QUICK_FLAT_ERS, window=25, iterations=10, lr=0.1)
+    cfg["data"]["init_args"]["seed"] = cfg["data"]["init_args"].pop("val_seed")
+    run = tmp_path / "runs" / "quick" / "version_0"
+    run.mkdir(parents=True)
+    saved = run / "config.yaml"
+    saved.write_text(yaml.safe_dump(cfg, sort_keys=False))
+    before = saved.read_bytes()
+    cli = ParseOnlyCLI(args=["--config", str(saved)])
+    ers = cli.config.model.init_args.ers
+    assert "extensions" in ers and "layers" not in ers
+    assert instantiate_ers(ers).resolved() == quick_ers().resolved()
+    assert cli.config.data.init_args.val_seed == 0
+    assert cli.run_folders()[0] == saved.parent  # where --ckpt_path best / last looks
+    assert saved.read_bytes() == before
