@@ -187,21 +187,22 @@ def upgrade_run_config(config: dict, where: str = "the run's config.yaml") -> bo
     return changed
 
 
-def find_checkpoint(which: str, folders: Sequence[str | Path]) -> Path:
+def find_checkpoint(which: str, folders: Sequence[str | Path], flag: str = "--ckpt_path") -> Path:
     """A checkpoint file: ``which`` itself, or ``best`` / ``last`` found in a run's ``checkpoints/``.
 
     Args:
         which: A path, ``best`` (the newest ``best*.ckpt``, written by ``ClosedLoopCheckpoint``) or
             ``last`` (``last.ckpt``).
         folders: Run folders to search for ``best`` / ``last``, in order (the first one with a match wins).
+        flag: The command-line flag that gave ``which``, for the error (``--ckpt_path``, ``--ckpt``).
 
     Raises:
-        FileNotFoundError: Naming the file or the folders searched.
+        FileNotFoundError: One line naming the flag, the file or the folders searched, and what was expected.
     """
     if which not in ("best", "last"):
         path = Path(which)
         if not path.is_file():
-            raise FileNotFoundError(f"--ckpt_path {which}: no such checkpoint file")
+            raise FileNotFoundError(f"{flag} {which}: no such checkpoint file")
         return path
     pattern = "best*.ckpt" if which == "best" else "last.ckpt"
     searched = []
@@ -212,7 +213,7 @@ def find_checkpoint(which: str, folders: Sequence[str | Path]) -> Path:
         if found:
             return found[-1]
     where = ", ".join(searched) or "no run folder"
-    raise FileNotFoundError(f"--ckpt_path {which}: no {pattern} in {where}")
+    raise FileNotFoundError(f"{flag} {which}: no {pattern} in {where}")
 
 
 class PVMDNNCLI(LightningCLI):

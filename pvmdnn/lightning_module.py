@@ -20,7 +20,7 @@ from pvmdnn.checkpointing import size_differences
 from pvmdnn.codec import SoftmaxCodec
 from pvmdnn.config import ProprioceptivePathwayConfig, VisualPathwayConfig
 from pvmdnn.ers import ERSConfig, StateSubspace
-from pvmdnn.evaluation import RecognitionTarget, outside_inference_mode, scores_from_sums
+from pvmdnn.evaluation import RecognitionTarget, outside_inference_mode
 from pvmdnn.network import LOSS_REDUCTIONS, PVMDNN, Rollout, prediction_errors, reduce_errors
 
 
@@ -305,8 +305,8 @@ class PVMDNNModule(L.LightningModule):
             gathered: list[list] = [None] * torch.distributed.get_world_size()
             torch.distributed.all_gather_object(gathered, rows)
             rows = [r for part in gathered for r in part]
-        for condition, sums in scoring.TestRows.totals(rows).items():
-            for name, value in scores_from_sums(sums).items():
+        for condition, scores in scoring.TestRows.scores(rows).items():
+            for name, value in scores.items():
                 # every process holds the same value: "max" keeps it exact (a mean of the copies need not)
                 self.log(f"test/{condition}/{name}", value, sync_dist=True, reduce_fx="max")
         self._test_rows.rows = []

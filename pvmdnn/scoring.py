@@ -7,13 +7,13 @@ that pool over any batches and processes (:class:`TestRows`). Plain PyTorch; no 
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 
 import torch
 from torch import Tensor
 
 from pvmdnn.codec import SoftmaxCodec
-from pvmdnn.ers import ERSConfig, StateSubspace
+from pvmdnn.ers import ERSConfig, ERSResult, StateSubspace
 from pvmdnn.evaluation import (
     CONDITIONS,
     RecognitionTarget,
@@ -117,12 +117,36 @@ def ers_sums(
     Returns:
         condition -> sum -> (B,) tensor (:func:`~pvmdnn.evaluation.condition_sums`).
     """
+    return ers_results(network, codec, batch, config, conditions, steps, recognition, subspace, progress, device)[0]
+
+
+def ers_results(
+    network: PVMDNN,
+    codec: SoftmaxCodec,
+    batch: dict[str, Tensor],
+    config: ERSConfig,
+    conditions: list[str],
+    steps: int | None,
+    recognition: dict[str, RecognitionTarget] | None = None,
+    subspace: StateSubspace | None = None,
+    progress: Progress = None,
+    device: torch.device | str | None = None,
+    record: Sequence[str] = (),
+) -> tuple[Sums, dict[str, ERSResult]]:
+    """:func:`ers_sums` and each condition's :class:`~pvmdnn.ers.ERSResult` (for figures and diagnostics).
+
+    Args:
+        record: Layers whose activations the results keep besides the recognition layers (e.g. ``("PF",)``).
+        Others: As for :func:`ers_sums`.
+
+    Returns:
+        (condition -> sum -> (B,) tensor, condition -> ERSResult of the batch's B sequences).
+    """
     batch = outside_inference_mode(batch, device)
     with torch.inference_mode(False):
-        sums, _ = experiment2_sums(
-            network, codec, batch, config, recognition, conditions, steps, progress, subspace=subspace
+        return experiment2_sums(
+            network, codec, batch, config, recognition, conditions, steps, progress, record=record, subspace=subspace
         )
-    return sums
 
 
 def ers_scores(
@@ -217,6 +241,12 @@ class TestRows:
                 for key, value in sums.items():
                     into[key] = into.get(key, 0.0) + value
         return totals
+
+    @staticmethod
+    def scores(rows: Iterable[tuple[int, dict[str, dict[str, float]]]]) -> dict[str, dict[str, float]]:
+        """condition -> metric -> score over ``rows`` (of every process): :meth:`totals` through
+        :func:`~pvmdnn.evaluation.scores_from_sums`, as ``trainer.test`` logs them."""
+        return {condition: scores_from_sums(sums) for condition, sums in TestRows.totals(rows).items()}
 
 
 def nan_reasons(

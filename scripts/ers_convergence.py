@@ -25,17 +25,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import torch  # noqa: E402
 
 from pvmdnn.checkpointing import load_weights  # noqa: E402
-from pvmdnn.cli import PVMDNNCLI  # noqa: E402
+from pvmdnn.cli import PVMDNNCLI, find_checkpoint, run_script  # noqa: E402
 from pvmdnn.evaluation import ers_subspace, experiment2_scores, outside_inference_mode, recognition_targets  # noqa: E402
-
-
-def find_checkpoint(run: Path, which: str) -> Path:
-    if which not in ("best", "last"):
-        return Path(which)
-    found = sorted((run / "checkpoints").glob("best-*.ckpt" if which == "best" else "last.ckpt"))
-    if not found:
-        raise SystemExit(f"--ckpt {which}: no such checkpoint under {run / 'checkpoints'}")
-    return found[-1]
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -54,7 +45,7 @@ def main(argv: list[str] | None = None) -> dict:
     run = Path(opts.run)
     base = ["--config", str(run / "config.yaml"), "--test_after_fit", "false", "--trainer.logger", "false"]
     cli = PVMDNNCLI(args=[*base, *overrides])
-    load_weights(cli.model, find_checkpoint(run, opts.ckpt))
+    load_weights(cli.model, find_checkpoint(opts.ckpt, [run], flag="--ckpt"))
     model, dm = cli.model.eval(), cli.datamodule
     net, codec = model.network, model.codec
     train = outside_inference_mode(dm.training_batch())
@@ -108,4 +99,4 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    run_script(main)

@@ -157,7 +157,7 @@ def test_runs_mode_compares_trainings_on_the_plain_and_the_full_rows(run_dir, tm
 def test_bad_arguments_are_refused(run_dir, tmp_path):
     with pytest.raises(SystemExit, match="draws"):
         evaluate.main(["--run", str(run_dir), "--ckpt", "last", "--draws", "9", "--out", str(tmp_path / "x.json")])
-    with pytest.raises(SystemExit, match="best-"):
+    with pytest.raises(FileNotFoundError, match=r"^--ckpt best: no best\*\.ckpt in \S+/checkpoints$"):
         evaluate.main(["--run", str(run_dir), "--out", str(tmp_path / "x.json")])  # 3 teacher-forced epochs: no best
     with pytest.raises(SystemExit, match="config.yaml"):
         evaluate.main(["--run", str(tmp_path), "--out", str(tmp_path / "x.json")])

@@ -161,7 +161,7 @@ def test_mismatched_checkpoint_gives_one_clear_line(run_dir, tmp_path):
     torch.save({"state_dict": model.state_dict(), "hyper_parameters": dict(model.hparams)}, three)
     with pytest.raises(SystemExit, match=r"^\S+three.ckpt: .* 3 joints x 10 softmax units.* 2 elbow joints"):
         load_script("imitate").main(["--config", str(run_dir / "config.yaml"), "--ckpt_path", str(three)])
-    with pytest.raises(SystemExit, match="no best checkpoint"):
+    with pytest.raises(SystemExit, match=r"^--ckpt_path best: no best\*\.ckpt in \S+/checkpoints$"):
         load_script("imitate").main(["--config", str(other), "--ckpt_path", "best"])
 
 

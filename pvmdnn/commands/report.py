@@ -10,8 +10,10 @@ Experiment 1: closed-loop generation from every primitive's learned initial stat
 per pixel against a mean-frame predictor, joint RMSE), Fig. 2b (generated vs. recorded joints
 and frames) and Fig. 2c (PCA of the V_S / P_S initial states with the gesture types' silhouette).
 Experiment 2: ERS minimising the visual / proprioceptive error against visual / proprioceptive
-entrainment on the simulated ERS test sequences, with cross-modal recall and recognition
-scores, Fig. 3 and Fig. 4 analogues. ERS uses the run's ``model.init_args.ers`` (what
+entrainment on every ERS test sequence (all batches and draws of the test split, pooled as
+``trainer.test`` pools them: :class:`pvmdnn.scoring.TestRows`), with cross-modal recall and
+recognition scores; the per-segment and state-distance analyses and the Fig. 3 and Fig. 4
+analogues take the first test batch. ERS uses the run's ``model.init_args.ers`` (what
 ``trainer.test`` scored with) over its ``model.init_args.test_steps``; each ERS flag overrides one
 key. Other arguments override the run's config.yaml as on the LightningCLI, e.g.
 ``--data.init_args.time_jitter 0`` (test sequences without the time warp) or
@@ -32,20 +34,17 @@ from pathlib import Path
 import torch
 
 from callbacks.initial_state_pca import initial_state_pca, pca_figure, silhouettes_over_time
+from pvmdnn import scoring
 from pvmdnn.checkpointing import load_weights
 from pvmdnn.cli import PVMDNNCLI, ArgumentParser, find_checkpoint, run_script
 from pvmdnn.commands.ers import add_ers_flags, ers_config_from, run_name
 from pvmdnn.evaluation import (
     CONDITIONS,
+    condition_sums,
     coupling_scores,
-    ers_subspace,
-    experiment2_scores,
     generation_scores,
     intention_ablation,
-    recognition_scores,
     recognition_target,
-    recognition_targets,
-    replay_scores,
     scores_by_segment,
     segment_start_scores,
     slow_layer_stats,
@@ -286,8 +285,10 @@ def write_markdown(path: Path, r: dict, argv: list[str]) -> None:
         *intention_lines(r, e1),
         "## Experiment 2: ERS vs. sensory entrainment on the ERS test sequences",
         "",
-        f"{ers['test_sequences']} test sequences, W={ers['window']}, {ers['iterations']} iterations, lr {ers['lr']}, "
-        f"steps per sequence: {ers['steps'] or 'all'}; ERS + entrainment took {ers['seconds'] / 60:.1f} min.",
+        f"{ers['test_sequences']} test sequences (every one of the test split, scored as `trainer.test` scores them),"
+        f" W={ers['window']}, {ers['iterations']} iterations, lr {ers['lr']}, steps per sequence: "
+        f"{ers['steps'] or 'all'}; ERS + entrainment took {ers['seconds'] / 60:.1f} min. The per-segment tables,"
+        f" the state distances and the figures take the first test batch ({ers['diagnostic_sequences']} sequences).",
         f"ERS optimises the window initial states of: {ers['layers']}.",
         "Recognition compares the activations of "
         + "; ".join(f"{c}: {'+'.join(v)}" for c, v in r["recognition_layers"].items())
@@ -409,32 +410,40 @@ def main(argv: list[str] | None = None) -> dict:
     results["intention_ablation"] = intention_ablation(net, codec, train)
 
     # ---------------------------------------------------------------- Experiment 2
-    test = next(iter(dm.test_dataloader()))
-    target = recognition_targets(net, train, info["gesture"], model.recognition_layers)
+    # every test sequence (all batches, all draws), pooled as trainer.test pools them (scoring.TestRows);
+    # the per-segment, state-distance and segment-start analyses and the figures take the first test batch
+    recognition, subspace = scoring.ers_references(net, train, info["gesture"], config, model.recognition_layers)
     slow = recognition_target(net, train, info["gesture"], SLOW_LAYERS)
-    subspace = ers_subspace(net, train, config)  # None unless the run's ERS names ers.subspace
+    rows = scoring.TestRows({k: train[k] for k in ("vision", "joints")}, ers_steps, recognition, config.window)
+    slow_rows = scoring.TestRows()  # recognition on V_S + P_S for every condition
+    test = res = None
     start = time.perf_counter()
+    for i, batch in enumerate(dm.test_dataloader()):
 
-    def progress(t: int, total: int, err: torch.Tensor) -> None:
-        if t % 20 == 0 or t == total - 1:
-            print(f"  ERS step {t + 1}/{total}, {time.perf_counter() - start:.0f} s", flush=True)
+        def progress(t: int, total: int, err: torch.Tensor, i: int = i) -> None:
+            if t % 20 == 0 or t == total - 1:
+                print(f"  test batch {i}: ERS step {t + 1}/{total}, {time.perf_counter() - start:.0f} s", flush=True)
 
-    scores, res = experiment2_scores(
-        net,
-        codec,
-        test,
-        config,
-        target,
-        list(CONDITIONS),
-        ers_steps,
-        progress,
-        record=("VS", "PS", "PF"),
-        subspace=subspace,
-    )
+        sums, results_i = scoring.ers_results(
+            net, codec, batch, config, list(CONDITIONS), ers_steps, recognition, subspace, progress,
+            record=("VS", "PS", "PF"),
+        )  # fmt: skip
+        index = [int(j) for j in batch["index"]] if "index" in batch else None
+        for note in rows.add(batch, sums, index):
+            print(note, flush=True)
+        slow_sums = {c: condition_sums(results_i[c], batch, codec, slow, config.window) for c in CONDITIONS}
+        slow_rows.add(batch, slow_sums, index)
+        if test is None:
+            test, res = batch, results_i
+    if test is None:
+        raise ValueError(f"--run {run_dir}: the run's test split holds no sequence (data.init_args.num_test_sequences)")
+    pooled = scoring.TestRows.scores(rows.rows)
+    scores = {c: pooled[c] for c in CONDITIONS}
     results["experiment2"] = scores
     results["by_segment"] = {c: scores_by_segment(res[c], test, codec) for c in CONDITIONS}
-    if bool((test["labels"] >= 0).all()):  # the yardsticks and the distances need the primitive of every step
-        results["replay"] = replay_scores(train, test, ers_steps)
+    if "replay" in pooled:  # over the test sequences labelled at every step
+        results["replay"] = {name: pooled[name] for name in ("replay", "primitive_mean")}
+    if bool((test["labels"] >= 0).all()):  # the distances need the primitive of every step
         results["state_distances"] = {
             c: state_distances(rollout.activations, res[c].activations, test["labels"], config.window)
             for c in CONDITIONS
@@ -442,9 +451,10 @@ def main(argv: list[str] | None = None) -> dict:
     if opts.segment_starts:
         print("each later primitive as a fresh test sequence:", flush=True)
         results["segment_starts"] = segment_start_scores(net, codec, test, config, list(CONDITIONS), subspace=subspace)
-    results["recognition_layers"] = {c: list(target[c].reference.layers) for c in CONDITIONS}
+    results["recognition_layers"] = {c: list(recognition[c].reference.layers) for c in CONDITIONS}
+    slow_scores = scoring.TestRows.scores(slow_rows.rows)
     results["recognition_slow_layers"] = {
-        c: recognition_scores(res[c], test["labels"], slow, config.window) for c in CONDITIONS
+        c: {k: v for k, v in slow_scores[c].items() if k in ("recognition_acc", "gesture_type_acc")} for c in CONDITIONS
     }
     results["ers"] = {
         "window": config.window,
@@ -458,7 +468,8 @@ def main(argv: list[str] | None = None) -> dict:
         "start_intentions": config.start_intentions,
         "steps": ers_steps,
         "seconds": time.perf_counter() - start,
-        "test_sequences": int(test["vision"].shape[0]),
+        "test_sequences": len({index for index, _ in rows.rows}),
+        "diagnostic_sequences": int(test["vision"].shape[0]),
     }
     one = {k: v[:1] for k, v in test.items()}
     for condition in ("ers_vision", "ers_motor"):

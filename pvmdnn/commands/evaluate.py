@@ -1,0 +1,410 @@
+"""Held-out ERS evaluation of trained runs, per draw of the test (or validation) split.
+
+    pvmdnn-evaluate --run RUN_DIR [--ckpt best|last|PATH] [--grid ablation|iterations]
+        [--split test|val] [--draws 1,2,3] [--out FILE.json]
+    pvmdnn-evaluate --runs RUN_A RUN_B ... --out FILE.json [--split ...] [--draws ...]
+
+``RUN_DIR`` is a training's log folder (``runs/<name>/version_<k>``, holding ``config.yaml`` and
+``checkpoints/``). Each row of the grid is an ERS setting; each (run, row, draw) is scored as
+``trainer.test`` scores the test split (:func:`~pvmdnn.scoring.ers_scores`,
+all four conditions, the run's ``test_steps``) and appended to the JSON results file at once, so an
+interrupted evaluation resumes where it stopped: rows already in the file (same run, row, split,
+draw and settings) are not recomputed. A Markdown table (mean and min-max over the draws) is
+printed and written beside the JSON file.
+
+Grids (:data:`GRIDS`) are data: row name -> ERS overrides, applied to the run's own ERS settings
+(``base: run``, the default) or to the paper's plain ERS at the run's window, iterations and lr
+(``base: paper``); ``recognition_layers`` may be given too. ``ablation`` is made from the run's
+config: the paper's plain ERS, each extension of the run's ERS added to it alone, then all of the
+run's. ``--runs`` compares trainings on the plain and the full rows. Further arguments go to the
+LightningCLI (e.g. ``--data.init_args.data_dir DIR``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import yaml
+from tqdm import tqdm
+
+from datamodules.sequence_datamodule import draws_of
+from datamodules.sequences import write_json_atomic
+from pvmdnn import scoring
+from pvmdnn.checkpointing import load_weights
+from pvmdnn.cli import PVMDNNCLI, ArgumentParser, find_checkpoint, run_script, upgrade_run_config
+from pvmdnn.ers import ERSConfig
+from pvmdnn.evaluation import CONDITIONS
+from pvmdnn.network import SLOW_LAYERS
+
+PLAIN = "paper ERS"
+FULL = "run's ERS (all)"
+#: Settings of the paper's ERS that every row takes from the run (the paper: W = 30, 50 iterations, lr 0.1).
+SHARED = ("window", "iterations", "lr")
+#: ERSConfig fields that go together in one ablation row (a field not named here is a row of its own).
+EXTENSIONS: dict[str, tuple[str, ...]] = {
+    "layers": ("layers",),
+    "start_layers": ("start_layers",),
+    "unoptimised_start": ("unoptimised_start",),
+    "subspace": ("subspace", "subspace_scale", "subspace_prior"),
+    "start_intentions": ("start_intentions",),
+    "proposals": ("proposals", "proposal_candidates"),
+}
+RECOGNITION = "recognition_layers"
+Row = dict[str, Any]  # ERSConfig overrides, plus optional "base" ("run" or "paper") and "recognition_layers"
+
+
+def extension_groups() -> dict[str, tuple[str, ...]]:
+    """Every ERSConfig field beyond :data:`SHARED`, grouped as in :data:`EXTENSIONS`."""
+    named = {k for keys in EXTENSIONS.values() for k in keys}
+    rest = {f.name: (f.name,) for f in dataclasses.fields(ERSConfig) if f.name not in named and f.name not in SHARED}
+    return {**EXTENSIONS, **rest}
+
+
+def _differs(a: object, b: object) -> bool:
+    return json.dumps(a, sort_keys=True, default=str) != json.dumps(b, sort_keys=True, default=str)
+
+
+def ablation_grid(model) -> dict[str, Row]:
+    """The paper's plain ERS, each of the run's ERS extensions added alone, then all of the run's."""
+    run, paper = model.ers_config, ERSConfig()
+    rows: dict[str, Row] = {PLAIN: {"base": "paper"}}
+    for name, keys in extension_groups().items():
+        if any(_differs(getattr(run, k), getattr(paper, k)) for k in keys):
+            rows[f"paper + {name}"] = {"base": "paper", **{k: getattr(run, k) for k in keys}}
+    if _differs(model.recognition_layers, list(SLOW_LAYERS)):
+        rows[f"paper + {RECOGNITION}"] = {"base": "paper", RECOGNITION: model.recognition_layers}
+    rows[FULL] = {"base": "run"}
+    return rows
+
+
+def compare_grid(model) -> dict[str, Row]:
+    """The rows ``--runs`` compares trainings on: the paper's plain ERS and the run's own."""
+    return {PLAIN: {"base": "paper"}, FULL: {"base": "run"}}
+
+
+#: Grid name -> rows (or a function of the model giving them).
+GRIDS: dict[str, dict[str, Row] | Callable[[Any], dict[str, Row]]] = {
+    "ablation": ablation_grid,
+    # trainer.test's time against its scores at the paper's window: fixed iterations and the convergence test
+    # (ers.stop_improvement over ers.stop_patience = 5 updates, at most 50), cheapest rows first
+    "iterations": {
+        "W = 30, 10 iterations": {"window": 30, "iterations": 10},
+        "W = 30, ≤ 50, stop at 5 %": {"window": 30, "iterations": 50, "stop_improvement": 0.05},
+        "W = 30, ≤ 50, stop at 1 %": {"window": 30, "iterations": 50, "stop_improvement": 0.01},
+        "W = 30, 20 iterations": {"window": 30, "iterations": 20},
+        "W = 30, 50 iterations": {"window": 30, "iterations": 50},
+    },
+    # cheaper settings than the run's own ERS, at its window and iteration cap (to choose a default on val)
+    "convergence": {
+        FULL: {},
+        "run's ERS, stop at 5 %": {"stop_improvement": 0.05},
+        "run's ERS, stop at 2 %": {"stop_improvement": 0.02},
+        "run's ERS, half the iterations": {"iterations_scale": 0.5},
+    },
+}
+
+
+def row_settings(model, row: Row) -> tuple[ERSConfig, list[str] | dict[str, list[str]]]:
+    """The ERS config and the recognition layers of a row for this model."""
+    row = dict(row)
+    base = row.pop("base", "run")
+    layers = row.pop(RECOGNITION, None)
+    run = model.ers_config
+    if "iterations_scale" in row:
+        row["iterations"] = max(1, round(run.iterations * row.pop("iterations_scale")))
+    if base == "paper":
+        config = ERSConfig(**{k: getattr(run, k) for k in SHARED})
+        layers = list(SLOW_LAYERS) if layers is None else layers
+    elif base == "run":
+        config = run
+        layers = model.recognition_layers if layers is None else layers
+    else:
+        raise ValueError(f"a grid row's base must be 'run' or 'paper', got {base!r}")
+    try:
+        return dataclasses.replace(config, **row), layers
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"grid row {row}: {e}") from e
+
+
+# ---------------------------------------------------------------------- runs
+def run_config(run_dir: Path) -> Path:
+    """The run's ``config.yaml``, a config of an earlier version upgraded (:func:`pvmdnn.cli.upgrade_run_config`)."""
+    path = run_dir / "config.yaml"
+    if not path.is_file():
+        raise SystemExit(f"--run {run_dir}: no config.yaml (expected a training's log folder runs/<name>/version_<k>)")
+    cfg = yaml.safe_load(path.read_text())
+    try:
+        if not upgrade_run_config(cfg, str(path)):
+            return path
+    except ValueError as e:
+        raise SystemExit(str(e)) from e
+    fixed = Path(tempfile.mkdtemp(prefix="evaluate_")) / "config.yaml"
+    fixed.write_text(yaml.safe_dump(cfg, sort_keys=False))
+    return fixed
+
+
+def load_run(run_dir: Path, ckpt: str, cli_args: list[str]):
+    """(model with the checkpoint's weights, its DataModule, the checkpoint path)."""
+    config, path = run_config(run_dir), find_checkpoint(ckpt, [run_dir], flag="--ckpt")
+    args = ["--config", str(config), "--trainer.logger", "false", "--test_after_fit", "false"]
+    cli = PVMDNNCLI(args=args + cli_args, save_config_callback=None)
+    try:
+        load_weights(cli.model, path)
+    except (FileNotFoundError, ValueError) as e:
+        raise SystemExit(f"--ckpt {path}: {e}") from e
+    return cli.model.eval(), cli.datamodule, path
+
+
+# ---------------------------------------------------------------------- scores
+def ratios(scores: dict[str, dict[str, float]]) -> dict[str, float]:
+    """The cross-modal ratios to entrainment: joints recalled from vision, frames recalled from the joints."""
+
+    def ratio(a: float, b: float) -> float:
+        return a / b if b > 0 else math.nan
+
+    return {
+        "vision_to_joints": ratio(scores["ers_vision"]["joint_rmse_deg"], scores["entrain_vision"]["joint_rmse_deg"]),
+        "joints_to_frames": ratio(scores["ers_motor"]["vision_mse"], scores["entrain_motor"]["vision_mse"]),
+    }
+
+
+def _plain(obj: Any) -> Any:
+    return json.loads(json.dumps(obj, default=str))
+
+
+def record_key(record: dict[str, Any]) -> tuple:
+    return record["run"], record["row"], record["split"], record["draw"]
+
+
+def load_records(path: Path) -> list[dict[str, Any]]:
+    if not path.is_file():
+        return []
+    try:
+        data = json.loads(path.read_text())
+        return list(data["records"])
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise SystemExit(f"--out {path}: not a results file of scripts/evaluate.py ({e}); move it away") from e
+
+
+def save_records(path: Path, records: list[dict[str, Any]]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(path, {"records": records})
+
+
+def evaluate(
+    runs: list[Path],
+    grid: str,
+    split: str,
+    draws: list[int] | None,
+    out: Path,
+    ckpt: str = "best",
+    cli_args: list[str] | None = None,
+    progress: bool = True,
+) -> list[dict[str, Any]]:
+    """Score every (run, row, draw) not yet in ``out`` and append it there; return the records of this grid."""
+    records = load_records(out)
+    index = {record_key(r): i for i, r in enumerate(records)}
+    wanted: list[tuple] = []
+    for run_dir in runs:
+        model, dm, path = load_run(run_dir, ckpt, list(cli_args or []))
+        rows = compare_grid if grid == "runs" else GRIDS[grid]
+        rows = rows(model) if callable(rows) else rows
+        available = sorted(set(draws_of(dm.split_data(split)).tolist()))
+        chosen = available if draws is None else draws
+        missing = [d for d in chosen if d not in available]
+        if missing:
+            raise SystemExit(f"--draws {missing}: the {split} split holds draws {available}")
+        train, gestures = dm.training_batch(), dm.sequence_info["gesture"]
+        todo = []
+        for name, row in rows.items():
+            config, layers = row_settings(model, row)
+            settings = _plain(
+                {"ers": dataclasses.asdict(config), RECOGNITION: layers, "steps": model.test_steps, "ckpt": str(path)}
+            )
+            for draw in chosen:
+                key = (str(run_dir), name, split, int(draw))
+                wanted.append(key)
+                if key in index and records[index[key]].get("settings") == settings:
+                    continue
+                todo.append((name, config, layers, settings, int(draw)))
+        bar = tqdm(total=len(todo), desc=f"{run_dir.name} {grid}/{split}", disable=not progress, dynamic_ncols=True)
+        references: dict[str, tuple] = {}
+        for name, config, layers, settings, draw in todo:
+            if name not in references:
+                references = {
+                    name: scoring.ers_references(model.network, train, gestures, config, layers, model.device)
+                }
+            recognition, subspace = references[name]
+            batch = dm.split_batch(split, draw)
+
+            def step(t: int, total: int, err, name=name, draw=draw, bar=bar) -> None:
+                if t % 10 == 0 or t == total - 1:
+                    bar.set_postfix_str(f"{name}, draw {draw}: step {t + 1}/{total}")
+
+            start = time.perf_counter()
+            scores = scoring.ers_scores(
+                model.network,
+                model.codec,
+                batch,
+                config,
+                list(CONDITIONS),
+                model.test_steps,
+                recognition,
+                subspace,
+                step,
+                model.device,
+            )
+            seconds = time.perf_counter() - start
+            record = {
+                "run": str(run_dir),
+                "row": name,
+                "split": split,
+                "draw": draw,
+                "sequences": int(batch["vision"].shape[0]),
+                "settings": settings,
+                "scores": scores,
+                "ratios": ratios(scores),
+                "seconds": seconds,
+                "finished": time.time(),
+                "chance": {"recognition": 1 / len(gestures), "gesture_type": 1 / len(set(gestures))},
+            }
+            key = record_key(record)
+            if key in index:
+                records[index[key]] = record
+            else:
+                index[key] = len(records)
+                records.append(record)
+            save_records(out, records)
+            bar.update(1)
+        bar.close()
+    return [records[index[k]] for k in wanted]
+
+
+# ---------------------------------------------------------------------- table
+COLUMNS = (
+    ("vision → joints", lambda r: r["ratios"]["vision_to_joints"], "{:.3f}"),
+    ("joints → frames", lambda r: r["ratios"]["joints_to_frames"], "{:.3f}"),
+    ("recognition (vision)", lambda r: r["scores"]["ers_vision"]["recognition_acc"], "{:.2f}"),
+    ("recognition (joints)", lambda r: r["scores"]["ers_motor"]["recognition_acc"], "{:.2f}"),
+    ("gesture (vision)", lambda r: r["scores"]["ers_vision"]["gesture_type_acc"], "{:.2f}"),
+    ("gesture (joints)", lambda r: r["scores"]["ers_motor"]["gesture_type_acc"], "{:.2f}"),
+    ("updates per step (vision)", lambda r: r["scores"]["ers_vision"].get("ers_iterations", math.nan), "{:.1f}"),
+    ("updates per step (joints)", lambda r: r["scores"]["ers_motor"].get("ers_iterations", math.nan), "{:.1f}"),
+    ("test time (s)", lambda r: r["seconds"], "{:.0f}"),
+)
+
+
+def spread(values: list[float], fmt: str) -> str:
+    """``mean (min–max)`` over the draws, or the value alone for one draw."""
+    finite = [v for v in values if v == v]
+    if not finite:
+        return "n/a"
+    mean = sum(finite) / len(finite)
+    if len(finite) == 1:
+        return fmt.format(mean)
+    return f"{fmt.format(mean)} ({fmt.format(min(finite))}–{fmt.format(max(finite))})"
+
+
+def markdown_table(records: list[dict[str, Any]], with_run: bool = False) -> str:
+    """One line per (run, row): each column's mean (min–max) over the draws."""
+    groups: dict[tuple, list[dict[str, Any]]] = {}
+    for r in records:
+        groups.setdefault((r["run"], r["row"]), []).append(r)
+    head = (["run"] if with_run else []) + ["ERS", "draws"] + [c[0] for c in COLUMNS]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for (run, row), rs in groups.items():
+        cells = ([Path(run).as_posix()] if with_run else []) + [row, ",".join(str(r["draw"]) for r in rs)]
+        cells += [spread([get(r) for r in rs], fmt) for _, get, fmt in COLUMNS]
+        lines.append("| " + " | ".join(cells) + " |")
+    if records:
+        c = records[0]["chance"]
+        lines.append("")
+        lines.append(
+            f"Split: {records[0]['split']}. Ratios: ERS error / entrainment error on the same draw (below 1: ERS "
+            f"recalls the other modality better). Chance: recognition {c['recognition']:.2f}, gesture type "
+            f"{c['gesture_type']:.2f}. Mean (min–max) over the draws."
+        )
+    return "\n".join(lines)
+
+
+#: The absolute scores behind the ratios: (condition, metric, format), entrainment beside each ERS condition.
+CONDITION_COLUMNS = (
+    ("ers_vision", "joint_rmse_deg", "{:.2f}°"),
+    ("entrain_vision", "joint_rmse_deg", "{:.2f}°"),
+    ("ers_vision", "vision_mse", "{:.4f}"),
+    ("ers_motor", "vision_mse", "{:.4f}"),
+    ("entrain_motor", "vision_mse", "{:.4f}"),
+    ("ers_motor", "joint_rmse_deg", "{:.2f}°"),
+    ("entrain_vision", "recognition_acc", "{:.2f}"),
+    ("entrain_motor", "recognition_acc", "{:.2f}"),
+)
+
+
+def conditions_table(records: list[dict[str, Any]], with_run: bool = False) -> str:
+    """One line per (run, row): the four conditions' own scores, mean (min–max) over the draws."""
+    groups: dict[tuple, list[dict[str, Any]]] = {}
+    for r in records:
+        groups.setdefault((r["run"], r["row"]), []).append(r)
+    head = (["run"] if with_run else []) + ["ERS"] + [f"{c} {m}" for c, m, _ in CONDITION_COLUMNS]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for (run, row), rs in groups.items():
+        cells = ([Path(run).as_posix()] if with_run else []) + [row]
+        cells += [spread([r["scores"][c].get(m, math.nan) for r in rs], fmt) for c, m, fmt in CONDITION_COLUMNS]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------- CLI
+def parse(argv: list[str] | None) -> tuple[argparse.Namespace, list[str]]:
+    p = ArgumentParser(
+        prog="pvmdnn-evaluate",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    which = p.add_mutually_exclusive_group(required=True)
+    which.add_argument("--run", type=Path, help="a training's log folder (config.yaml, checkpoints/)")
+    which.add_argument("--runs", type=Path, nargs="+", help="several trainings: the plain and the full ERS rows")
+    p.add_argument("--ckpt", default="best", help="best, last or a checkpoint path (default: best)")
+    p.add_argument("--grid", default="ablation", choices=sorted(GRIDS), help="the rows (with --run)")
+    p.add_argument("--split", default="test", choices=("test", "val"), help="test (default) or the ERS validation")
+    p.add_argument("--draws", default=None, help="comma-separated draws (seeds) of the split (default: all)")
+    p.add_argument("--out", type=Path, default=None, help="results file (.json; the table goes beside it as .md)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p.parse_known_args(argv)
+
+
+def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
+    opts, rest = parse(argv)
+    draws = None
+    if opts.draws:
+        try:
+            draws = [int(d) for d in opts.draws.split(",")]
+        except ValueError as e:
+            raise SystemExit(f"--draws {opts.draws}: expected comma-separated integers, e.g. 1,2,3") from e
+    if opts.runs:
+        if opts.out is None:
+            raise SystemExit("--runs needs --out FILE.json (the results of several runs go into one file)")
+        runs, grid, out = list(opts.runs), "runs", opts.out
+    else:
+        runs, grid = [opts.run], opts.grid
+        out = opts.out or opts.run / "evaluation" / f"{grid}_{opts.split}.json"
+    records = evaluate(runs, grid, opts.split, draws, out, opts.ckpt, rest, progress=not opts.no_progress)
+    table = markdown_table(records, with_run=len(runs) > 1)
+    table += "\n\nThe scores behind the ratios:\n\n" + conditions_table(records, with_run=len(runs) > 1)
+    out.with_suffix(".md").write_text(table + "\n")
+    print(table)
+    print(f"\nresults: {out}; table: {out.with_suffix('.md')}")
+    return records
+
+
+def run() -> None:
+    """Console entry point ``pvmdnn-evaluate``."""
+    run_script(main)
