@@ -20,12 +20,12 @@ import platform
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's package, installed or not
 
-import imitate  # noqa: E402
 import torch  # noqa: E402
 
 from datamodules.simulation.primitives import ImitationSimulator  # noqa: E402
+from pvmdnn.commands import imitate  # noqa: E402
 
 
 def budget(text: str) -> float | None:

@@ -1,4 +1,4 @@
-"""scripts/evaluate.py on a tiny trained run: its rows are trainer.test's scores, and it resumes."""
+"""pvmdnn-evaluate (scripts/evaluate.py) on a tiny trained run: its rows are trainer.test's scores, and it resumes."""
 
 from __future__ import annotations
 
@@ -11,10 +11,10 @@ import pytest
 from conftest import load_script, tiny_args
 
 from pvmdnn import scoring
+from pvmdnn.commands import evaluate
 from pvmdnn.ers import ERSConfig
 from pvmdnn.evaluation import CONDITIONS, METRICS
 
-evaluate = load_script("evaluate")
 ERS = "{window: 4, iterations: 3, lr: 0.1, layers: {motor: [VS, PF, PM, PS]}, start_intentions: {motor: true}}"
 # the paper's ERS at the run's window, iterations and lr (the run's config is merged with it: say every key)
 PLAIN = "{window: 4, iterations: 3, lr: 0.1, layers: [VF, VM, VS, PF, PM, PS], start_intentions: false}"

@@ -69,7 +69,10 @@ def test_console_entry_points_name_importable_callables():
     cfg.read(ROOT / "setup.cfg")
     lines = [s for s in cfg["options.entry_points"]["console_scripts"].splitlines() if s.strip()]
     entry = dict(tuple(part.strip() for part in line.split("=")) for line in lines)
-    assert set(entry) == {"pvmdnn-fit", "pvmdnn-test", "pvmdnn-ers", "pvmdnn-simulate", "pvmdnn-report"}
+    assert set(entry) == {
+        *("pvmdnn-fit", "pvmdnn-test", "pvmdnn-ers", "pvmdnn-simulate", "pvmdnn-report"),
+        *("pvmdnn-evaluate", "pvmdnn-imitate", "pvmdnn-benchmark"),
+    }
     for target in entry.values():
         module, _, attr = target.partition(":")
         assert callable(getattr(importlib.import_module(module), attr)), target

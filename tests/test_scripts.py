@@ -274,6 +274,23 @@ def test_report_writes_into_reports_not_docs(run_dir, tmp_path, monkeypatch, cap
     assert "reports/<run name>/" in capsys.readouterr().out
 
 
+def test_report_scores_every_test_sequence_as_trainer_test_does(run_dir, tmp_path):
+    """tiny.yaml's test split: 3 draws of one sequence; batch_size 2 makes test batches of 2 and 1."""
+    batches = ["--data.init_args.batch_size", "2"]
+    metrics = load_script("test").main(["--config", str(run_dir / "config.yaml"), "--ckpt_path", "last", *batches])
+    args = ["--run", str(run_dir), "--ckpt_path", "last", "--out", str(tmp_path), *batches]
+    results = load_script("report").main(args)
+    assert results["ers"]["test_sequences"] == 3 and results["ers"]["diagnostic_sequences"] == 2
+    pairs = [(f"test/{c}/{m}", v) for c in CONDITIONS for m, v in results["experiment2"][c].items()]
+    pairs += [(f"test/{name}/{m}", v) for name, scores in results["replay"].items() for m, v in scores.items()]
+    assert {"test/ers_vision/recognition_acc", "test/replay/joint_rmse_deg"} <= dict(pairs).keys()
+    for key, value in pairs:
+        assert value == pytest.approx(metrics[key], rel=1e-5, abs=1e-9, nan_ok=True), key
+    slow = results["recognition_slow_layers"]["ers_vision"]  # tiny.yaml recognises on V_S + P_S: the same scores
+    assert slow == pytest.approx({k: metrics[f"test/ers_vision/{k}"] for k in slow}, nan_ok=True)
+    assert "3 test sequences" in (tmp_path / "results.md").read_text()
+
+
 def test_no_hp_metric_placeholder_in_tensorboard(run_dir):
     acc = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
     acc.Reload()

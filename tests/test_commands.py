@@ -1,0 +1,65 @@
+"""The entry points pvmdnn-evaluate, pvmdnn-imitate and pvmdnn-benchmark: the same programs as their
+scripts/*.py, with a usage text and one-line errors (run in-process, not through an installed executable)."""
+
+from __future__ import annotations
+
+import configparser
+import importlib
+import sys
+
+import pytest
+from conftest import ROOT, load_script
+
+COMMANDS = ("evaluate", "imitate", "benchmark")
+
+
+def console_scripts() -> dict[str, str]:
+    cfg = configparser.ConfigParser()
+    cfg.read(ROOT / "setup.cfg")
+    lines = [s for s in cfg["options.entry_points"]["console_scripts"].splitlines() if s.strip()]
+    return dict(tuple(part.strip() for part in line.split("=")) for line in lines)
+
+
+@pytest.mark.parametrize("name", COMMANDS)
+def test_the_script_and_the_entry_point_run_the_same_function(name):
+    module = importlib.import_module(f"pvmdnn.commands.{name}")
+    assert console_scripts()[f"pvmdnn-{name}"] == f"pvmdnn.commands.{name}:run"
+    shim = load_script(name)
+    assert shim.main is module.main and shim.run is module.run
+    code = [s for s in (ROOT / "scripts" / f"{name}.py").read_text().split('"""')[-1].splitlines() if s.strip()]
+    assert len(code) <= 7  # the shim: imports, the path of this checkout, run()
+
+
+@pytest.mark.parametrize("name", COMMANDS)
+def test_help_of_the_entry_point(name, monkeypatch, capsys):
+    monkeypatch.setattr(sys, "argv", [f"pvmdnn-{name}", "--help"])
+    with pytest.raises(SystemExit) as exit_info:
+        importlib.import_module(f"pvmdnn.commands.{name}").run()
+    out = capsys.readouterr().out
+    assert exit_info.value.code == 0
+    assert out.startswith(f"usage: pvmdnn-{name} ") and "--traceback" in out  # the epilog of pvmdnn.cli
+
+
+@pytest.mark.parametrize(
+    "name, args, expected",
+    [
+        ("evaluate", [], "error: one of the arguments --run --runs is required (see --help)"),
+        ("imitate", ["--ckpt_path", "best"], "error: the following arguments are required: --config (see --help)"),
+        ("benchmark", ["--threads", "x"], "error: argument --threads: invalid int value: 'x' (see --help)"),
+    ],
+)
+def test_a_bad_argument_is_one_line(name, args, expected, monkeypatch, capsys):
+    monkeypatch.setattr(sys, "argv", [f"pvmdnn-{name}", *args])
+    with pytest.raises(SystemExit) as exit_info:
+        importlib.import_module(f"pvmdnn.commands.{name}").run()
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and err.strip().splitlines() == [expected]
+
+
+def test_a_missing_checkpoint_is_one_line_naming_the_flag_and_the_folder(tmp_path, monkeypatch, capsys):
+    (tmp_path / "config.yaml").write_text("model: {}\n")
+    monkeypatch.setattr(sys, "argv", ["pvmdnn-evaluate", "--run", str(tmp_path), "--ckpt", "best"])
+    with pytest.raises(SystemExit) as exit_info:
+        importlib.import_module("pvmdnn.commands.evaluate").run()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert exit_info.value.code == 2 and err == [f"error: --ckpt best: no best*.ckpt in {tmp_path / 'checkpoints'}"]
