@@ -50,7 +50,7 @@ from pathlib import Path
 
 import torch
 
-from pvmdnn.cli import ArgumentParser, run_script
+from pvmdnn.cli import ArgumentParser, UsageError, run_script
 from pvmdnn.config import ProprioceptivePathwayConfig, VisualPathwayConfig
 from pvmdnn.memory import keep_freed_memory
 from pvmdnn.network import LAYERS, PVMDNN, prediction_errors
@@ -384,7 +384,7 @@ def main(argv: list[str] | None = None) -> dict:
         rss_child(args.rss_child, args.tiny, args.threads)
         return {}
     if args.device == "cuda" and not torch.cuda.is_available():
-        ap.error(
+        raise UsageError(
             f"--device cuda: no CUDA device is visible to torch {torch.__version__} (built for CUDA "
             f"{torch.version.cuda}); run on a machine with an NVIDIA GPU and a CUDA build of torch, or use --device cpu"
         )
