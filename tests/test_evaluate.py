@@ -1,4 +1,4 @@
-"""scripts/evaluate.py on a tiny trained run: its rows are trainer.test's scores, and it resumes."""
+"""pvmdnn-evaluate (scripts/evaluate.py) on a tiny trained run: its rows are trainer.test's scores, and it resumes."""
 
 from __future__ import annotations
 
@@ -11,10 +11,10 @@ import pytest
 from conftest import load_script, tiny_args
 
 from pvmdnn import scoring
+from pvmdnn.commands import evaluate
 from pvmdnn.ers import ERSConfig
 from pvmdnn.evaluation import CONDITIONS, METRICS
 
-evaluate = load_script("evaluate")
 ERS = "{window: 4, iterations: 3, lr: 0.1, extensions: {motor: {layers: [VS, PF, PM, PS], start_intentions: true}}}"
 # the paper's ERS at the run's window, iterations and lr (the run's config is merged with it: say every key)
 PLAIN = "{window: 4, iterations: 3, lr: 0.1, extensions: null}"
@@ -171,7 +171,7 @@ def test_runs_mode_compares_trainings_on_the_plain_and_the_full_rows(run_dir, tm
 def test_bad_arguments_are_refused(run_dir, tmp_path):
     with pytest.raises(SystemExit, match="draws"):
         evaluate.main(["--run", str(run_dir), "--ckpt", "last", "--draws", "9", "--out", str(tmp_path / "x.json")])
-    with pytest.raises(SystemExit, match="best-"):
+    with pytest.raises(FileNotFoundError, match=r"^--ckpt best: no best\*\.ckpt in \S+/checkpoints$"):
         evaluate.main(["--run", str(run_dir), "--out", str(tmp_path / "x.json")])  # 3 teacher-forced epochs: no best
     with pytest.raises(SystemExit, match="config.yaml"):
         evaluate.main(["--run", str(tmp_path), "--out", str(tmp_path / "x.json")])
