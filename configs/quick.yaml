@@ -72,7 +72,7 @@ model:
     lr_scales:                   # the visual pathway and the initial states learn at 1.43 × lr
       network.visual: 1.43
       network.initial_states: 1.43
-    ers:                         # W = 25, 10 iterations (paper: 30 / 50)
+    ers:                         # W = 25, at most 10 iterations (paper: 30 / 50)
       window: 25
       iterations: 10
       lr: 0.1
@@ -87,6 +87,7 @@ model:
           proposals: true        # a sliding window may jump to a training run's state
         subspace_scale: 2.0      # a subspace step in standard deviations
         subspace_prior: 1.0      # pull towards the nearest training state
+        stop_improvement: 0.05  # a window stops once 5 updates improve its error by <= 5 % (docs/ers_convergence.md)
     test_steps: null             # every step of the ERS test sequences
     recognition_layers:          # the layers each modality's conditions are recognised on
       vision: [VS, PS]

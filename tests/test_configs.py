@@ -90,6 +90,7 @@ QUICK_FLAT_ERS = {
     "subspace_prior": 1.0,
     "start_intentions": True,
     "proposals": {"motor": True},
+    "stop_improvement": 0.05,
 }
 
 
