@@ -308,6 +308,8 @@ def test_the_convergence_script_compares_the_criteria_on_a_trained_run(tmp_path,
             "0.5",
             "--stop_error",
             "1e9",
+            "--repeats",
+            "2",
             "--data.init_args.data_dir",
             str(tiny_data_dir),
             "--out",
@@ -315,6 +317,8 @@ def test_the_convergence_script_compares_the_criteria_on_a_trained_run(tmp_path,
         ]
     )
     rows = {(r["criterion"], r["keep_moments"]): r["scores"] for r in result["rows"]}
+    for r in result["rows"]:  # --repeats 2: each setting timed twice, the median reported
+        assert len(r["times"]) == 2 and min(r["times"]) <= r["seconds"] <= max(r["times"])
     assert set(rows) == {(c, k) for c in ("fixed", "improvement 0.5", "error 1e+09") for k in (False, True)}
     for keep in (False, True):
         assert rows[("fixed", keep)]["ers_vision"]["ers_iterations"] == 4.0

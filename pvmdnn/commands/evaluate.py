@@ -244,6 +244,7 @@ def evaluate(
     ckpt: str = "best",
     cli_args: list[str] | None = None,
     progress: bool = True,
+    only: list[str] | None = None,
 ) -> list[dict[str, Any]]:
     """Score every (run, row, draw) not yet in ``out`` and append it there; return the records of this grid."""
     records = load_records(out)
@@ -253,6 +254,11 @@ def evaluate(
         model, dm, path = load_run(run_dir, ckpt, list(cli_args or []))
         rows = compare_grid if grid == "runs" else GRIDS[grid]
         rows = rows(model) if callable(rows) else rows
+        if only:
+            unknown = [name for name in only if name not in rows]
+            if unknown:
+                raise SystemExit(f"--rows {unknown}: the {grid} grid's rows are {list(rows)}")
+            rows = {name: row for name, row in rows.items() if name in only}
         available = sorted(set(draws_of(dm.split_data(split)).tolist()))
         chosen = available if draws is None else draws
         missing = [d for d in chosen if d not in available]
@@ -413,6 +419,7 @@ def parse(argv: list[str] | None) -> tuple[argparse.Namespace, list[str]]:
     p.add_argument("--split", default="test", choices=("test", "val"), help="test (default) or the ERS validation")
     p.add_argument("--draws", default=None, help="comma-separated draws (seeds) of the split (default: all)")
     p.add_argument("--out", type=Path, default=None, help="results file (.json; the table goes beside it as .md)")
+    p.add_argument("--rows", nargs="+", default=None, help="score only these rows of the grid (default: all)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p.parse_known_args(argv)
 
@@ -432,7 +439,9 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     else:
         runs, grid = [opts.run], opts.grid
         out = opts.out or opts.run / "evaluation" / f"{grid}_{opts.split}.json"
-    records = evaluate(runs, grid, opts.split, draws, out, opts.ckpt, rest, progress=not opts.no_progress)
+    records = evaluate(
+        runs, grid, opts.split, draws, out, opts.ckpt, rest, progress=not opts.no_progress, only=opts.rows
+    )
     table = markdown_table(records, with_run=len(runs) > 1)
     table += "\n\nThe scores behind the ratios:\n\n" + conditions_table(records, with_run=len(runs) > 1)
     out.with_suffix(".md").write_text(table + "\n")
