@@ -207,8 +207,8 @@ def test_a_run_folder_with_the_removed_aids_at_zero_still_loads(run_dir, tmp_pat
 def test_rows_scores_only_the_named_rows_and_refuses_unknown_ones(run_dir, tmp_path):
     out = tmp_path / "conv.json"
     args = ["--run", str(run_dir), "--ckpt", "last", "--grid", "convergence", "--draws", "2", "--out", str(out)]
-    records = evaluate.main([*args, "--no-progress", "--rows", "run's ERS, stop at 5 %"])
-    assert [r["row"] for r in records] == ["run's ERS, stop at 5 %"]
+    records = evaluate.main([*args, "--no-progress", "--rows", "stop at 5 %"])
+    assert [r["row"] for r in records] == ["stop at 5 %"]
     assert records[0]["settings"]["ers"]["extensions"]["stop_improvement"] == 0.05
     with pytest.raises(SystemExit, match=r"--rows \['nope'\]: the convergence grid's rows are"):
         evaluate.main([*args, "--rows", "nope"])
@@ -221,5 +221,5 @@ def test_the_iteration_grids_set_the_window_the_cap_and_the_criterion(run_dir):
     assert rows["W = 30, 50 iterations"].iterations == 50 and not rows["W = 30, 50 iterations"].stops_early
     stop = rows["W = 30, ≤ 50, stop at 5 %"]
     assert stop.iterations == 50 and stop.stop_improvement_for("vision") == stop.stop_improvement_for("motor") == 0.05
-    half = evaluate.row_settings(model, evaluate.GRIDS["convergence"]["run's ERS, half the iterations"])[0]
+    half = evaluate.row_settings(model, evaluate.GRIDS["convergence"]["half the iterations, fixed"])[0]
     assert half.iterations == max(1, round(model.ers_config.iterations / 2))

@@ -126,12 +126,12 @@ GRIDS: dict[str, dict[str, Row] | Callable[[Any], dict[str, Row]]] = {
         "W = 30, 20 iterations": {"window": 30, "iterations": 20},
         "W = 30, 50 iterations": {"window": 30, "iterations": 50},
     },
-    # cheaper settings than the run's own ERS, at its window and iteration cap (to choose a default on val)
+    # the run's own ERS at its window, with its iteration count fixed, against cheaper settings (choose on val)
     "convergence": {
-        FULL: {},
-        "run's ERS, stop at 5 %": {"stop_improvement": 0.05},
-        "run's ERS, stop at 2 %": {"stop_improvement": 0.02},
-        "run's ERS, half the iterations": {"iterations_scale": 0.5},
+        "fixed iterations": {"stop_improvement": 0.0, "stop_error": 0.0},
+        "stop at 5 %": {"stop_improvement": 0.05, "stop_error": 0.0},
+        "stop at 2 %": {"stop_improvement": 0.02, "stop_error": 0.0},
+        "half the iterations, fixed": {"iterations_scale": 0.5, "stop_improvement": 0.0, "stop_error": 0.0},
     },
 }
 
