@@ -17,6 +17,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from pvmdnn.ers.config import CONDITION_KEYS, MODALITIES, SHARED_KEYS  # noqa: E402
+
 #: Keys beyond the paper (docs/extensions.md says what each one buys); every other model key is the paper's
 #: or an implementation choice that does not change what is computed.
 EXTENSIONS = {
@@ -38,25 +40,7 @@ EXTENSIONS = {
     },
     "ers": {"extensions"},
     # every key of model.init_args.ers.extensions (and of its condition blocks) is beyond the paper
-    "ers.extensions": {
-        "layers",
-        "start_layers",
-        "unoptimised_start",
-        "subspace",
-        "start_intentions",
-        "proposals",
-        "stop_error",
-        "stop_improvement",
-        "vision",
-        "motor",
-        "both",
-        "subspace_scale",
-        "subspace_prior",
-        "proposal_candidates",
-        "keep_moments",
-        "stop_patience",
-        "budget_ms",
-    },
+    "ers.extensions": {*CONDITION_KEYS, *MODALITIES, *SHARED_KEYS},
 }
 SKIP = {"self", "args", "kwargs"}
 
