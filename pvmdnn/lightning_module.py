@@ -148,7 +148,7 @@ class PVMDNNModule(L.LightningModule):
         self.vision_weight, self.motor_weight = float(vision_weight), float(motor_weight)
         self.aids = TrainingAids.from_hparams(self.hparams)
         self.lr_scales = LrScales(lr_scales, (n for n, _ in self.named_parameters()))
-        # the recognition targets and the ers.subspace subspace, from the training sequences at test start
+        # the recognition targets and the ers.extensions subspace, from the training sequences at test start
         self._recognition: dict[str, RecognitionTarget] | None = None
         self._subspace: StateSubspace | None = None
         self._test_rows = scoring.TestRows()

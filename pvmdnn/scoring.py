@@ -77,7 +77,7 @@ def ers_references(
     if train is None:
         if config.needs_training_sequences:
             raise RuntimeError(
-                "ers.subspace and ers.proposals need the training sequences (a datamodule with "
+                "ers.extensions subspace and proposals need the training sequences (a datamodule with "
                 "training_batch()) to take the state subspace and the repertoire from"
             )
         return None, None
