@@ -114,24 +114,26 @@ def compare_grid(model) -> dict[str, Row]:
     return {PLAIN: {"base": "paper"}, FULL: {"base": "run"}}
 
 
+#: A row's convergence test off (the run's own ``stop_improvement`` / ``stop_error``, if any, replaced).
+FIXED: Row = {"stop_improvement": 0.0, "stop_error": 0.0}
 #: Grid name -> rows (or a function of the model giving them).
 GRIDS: dict[str, dict[str, Row] | Callable[[Any], dict[str, Row]]] = {
     "ablation": ablation_grid,
     # trainer.test's time against its scores at the paper's window: fixed iterations and the convergence test
     # (ers.extensions.stop_improvement over stop_patience = 5 updates, at most 50), cheapest rows first
     "iterations": {
-        "W = 30, 10 iterations": {"window": 30, "iterations": 10},
-        "W = 30, ≤ 50, stop at 5 %": {"window": 30, "iterations": 50, "stop_improvement": 0.05},
-        "W = 30, ≤ 50, stop at 1 %": {"window": 30, "iterations": 50, "stop_improvement": 0.01},
-        "W = 30, 20 iterations": {"window": 30, "iterations": 20},
-        "W = 30, 50 iterations": {"window": 30, "iterations": 50},
+        "W = 30, 10 iterations": {"window": 30, "iterations": 10, **FIXED},
+        "W = 30, ≤ 50, stop at 5 %": {"window": 30, "iterations": 50, **FIXED, "stop_improvement": 0.05},
+        "W = 30, ≤ 50, stop at 1 %": {"window": 30, "iterations": 50, **FIXED, "stop_improvement": 0.01},
+        "W = 30, 20 iterations": {"window": 30, "iterations": 20, **FIXED},
+        "W = 30, 50 iterations": {"window": 30, "iterations": 50, **FIXED},
     },
     # the run's own ERS at its window, with its iteration count fixed, against cheaper settings (choose on val)
     "convergence": {
-        "fixed iterations": {"stop_improvement": 0.0, "stop_error": 0.0},
-        "stop at 5 %": {"stop_improvement": 0.05, "stop_error": 0.0},
-        "stop at 2 %": {"stop_improvement": 0.02, "stop_error": 0.0},
-        "half the iterations, fixed": {"iterations_scale": 0.5, "stop_improvement": 0.0, "stop_error": 0.0},
+        "fixed iterations": FIXED,
+        "stop at 5 %": {**FIXED, "stop_improvement": 0.05},
+        "stop at 2 %": {**FIXED, "stop_improvement": 0.02},
+        "half the iterations, fixed": {"iterations_scale": 0.5, **FIXED},
     },
 }
 
