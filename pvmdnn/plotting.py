@@ -77,6 +77,15 @@ def joint_figure(
     return fig
 
 
+def save_figure(fig: Figure, path: str | Path, **savefig_kwargs) -> Path:
+    """Write ``fig`` to ``path`` and close it (pyplot keeps every open figure alive until closed)."""
+    try:
+        fig.savefig(path, **savefig_kwargs)
+    finally:
+        plt.close(fig)
+    return Path(path)
+
+
 def write_gif(path: str | Path, frames: np.ndarray | torch.Tensor, scale: int = 4, fps: float = 10.0) -> Path:
     """Write (T, H, W) frames in [-1, 1] as an animated grayscale GIF (Pillow)."""
     from PIL import Image

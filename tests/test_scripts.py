@@ -106,6 +106,9 @@ def test_ers_script_passes_layers_and_start_layers(run_dir, tmp_path):
 
 
 def test_report_script_writes_results_and_figures(run_dir, tmp_path):
+    import matplotlib.pyplot as plt
+
+    open_before = set(plt.get_fignums())
     load_script("report").main(
         [
             "--run",
@@ -158,6 +161,7 @@ def test_report_script_writes_results_and_figures(run_dir, tmp_path):
     over = results["pca"]["PS"]["silhouette_over_time"]
     assert over["0"] == pytest.approx(results["pca"]["PS"]["silhouette"])  # u^0: Fig. 2c's number
     assert "1" in over and "| none |" in md and "| PS | " in md and "t = 1" in md
+    assert set(plt.get_fignums()) <= open_before  # every figure it saved is closed again
 
 
 # ------------------------------------------------------------------ the newcomer's first hour

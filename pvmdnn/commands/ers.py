@@ -34,7 +34,7 @@ from pvmdnn.evaluation import (
     recognition_nan_reason,
     recognition_targets,
 )
-from pvmdnn.plotting import ers_figure, representation_pca_figure, write_gif
+from pvmdnn.plotting import ers_figure, representation_pca_figure, save_figure, write_gif
 
 #: ERSConfig keys a flag of the same name overrides.
 ERS_FLAGS = (
@@ -193,17 +193,17 @@ def main(argv: list[str] | None = None) -> dict:
     out = Path(opts.out) if opts.out else Path("reports") / run_name(folder) / "ers"
     out.mkdir(parents=True, exist_ok=True)
     err = (result.vision_error if CONDITIONS[opts.condition][1] == "vision" else result.motor_error)[0].numpy()
-    ers_figure(batch, result, codec, err, f"{opts.condition} on sequence {opts.sequence}").savefig(
-        out / f"fig3_{opts.condition}.png", dpi=110
-    )
+    fig = ers_figure(batch, result, codec, err, f"{opts.condition} on sequence {opts.sequence}")
+    save_figure(fig, out / f"fig3_{opts.condition}.png", dpi=110)
     _, train_roll = generation_scores(net, codec, train, record=("VS", "PS", "PF"))
-    representation_pca_figure(
+    fig = representation_pca_figure(
         train_roll.activations,
         result.activations,
         dm.sequence_info["names"],
         batch["labels"][0].numpy(),
         f"{opts.condition}: internal representations",
-    ).savefig(out / f"fig4_{opts.condition}.png", dpi=110)
+    )
+    save_figure(fig, out / f"fig4_{opts.condition}.png", dpi=110)
     side = torch.cat([batch["vision"][0, 1 : steps + 1], result.vision[0, :steps]], dim=-1)
     write_gif(out / f"{opts.condition}.gif", side)
     print(f"wrote {out}/fig3_{opts.condition}.png, fig4_{opts.condition}.png, {opts.condition}.gif")

@@ -53,7 +53,7 @@ from pvmdnn.evaluation import (
     swap_recovery,
 )
 from pvmdnn.network import SLOW_LAYERS
-from pvmdnn.plotting import ers_figure, frame_grid, joint_figure, plt, representation_pca_figure
+from pvmdnn.plotting import ers_figure, frame_grid, joint_figure, plt, representation_pca_figure, save_figure
 
 
 def table(rows: dict[str, dict[str, float]], columns: list[str]) -> str:
@@ -382,8 +382,11 @@ def main(argv: list[str] | None = None) -> dict:
     at = sorted({t for t in (t_r - 1, t_r, t_r + 2, t_r + 5, t_r + 10, t_r + 20, t_r + 40, last) if t <= last})
     results["swap_recovery"] = swap_recovery(net, codec, train, swap_step=t_r, at=at)
     sel = list(range(0, len(info["names"]), max(1, len(info["names"]) // 4)))[:4]
-    joint_figure(train["joints"][sel, 1:], codec.decode(rollout.motor[sel]), [info["names"][i] for i in sel]).savefig(
-        out / "fig2b_joints.png", dpi=110
+    names = [info["names"][i] for i in sel]
+    save_figure(
+        joint_figure(train["joints"][sel, 1:], codec.decode(rollout.motor[sel]), names),
+        out / "fig2b_joints.png",
+        dpi=110,
     )
     grid = frame_grid(train["vision"][sel, 1:], rollout.vision[sel], num_frames=10)[0].numpy()
     fig = plt.figure(figsize=(10, 1.2 * 2 * len(sel)))
@@ -393,7 +396,7 @@ def main(argv: list[str] | None = None) -> dict:
         "recorded (upper) vs. generated in closed loop (lower) rows: " + ", ".join(info["names"][i] for i in sel),
         fontsize=8,
     )
-    fig.savefig(out / "fig2b_frames.png", dpi=110, bbox_inches="tight")
+    save_figure(fig, out / "fig2b_frames.png", dpi=110, bbox_inches="tight")
     results["pca"] = {}
     steps = [0, 1, 2, 5, 10, 20, 40, train["vision"].shape[1] - 1]  # silhouettes over the generation
     for layer in ("VS", "PS"):
@@ -403,9 +406,8 @@ def main(argv: list[str] | None = None) -> dict:
             "silhouette": pca["silhouette"],
             "explained_variance": [float(x) for x in pca["explained_variance"]],
         }
-        pca_figure(pca, info["names"], info["gesture"], f"initial states of {layer}").savefig(
-            out / f"fig2c_pca_{layer}.png", dpi=110
-        )
+        fig = pca_figure(pca, info["names"], info["gesture"], f"initial states of {layer}")
+        save_figure(fig, out / f"fig2c_pca_{layer}.png", dpi=110)
         internal = rollout.internal[layer][: len(info["names"])].flatten(2).double().numpy()  # (N, T, F)
         results["pca"][layer]["silhouette_over_time"] = silhouettes_over_time(states, internal, info["gesture"], steps)
     results["intention_ablation"] = intention_ablation(net, codec, train)
@@ -472,16 +474,17 @@ def main(argv: list[str] | None = None) -> dict:
     for condition in ("ers_vision", "ers_motor"):
         r = res[condition].select(slice(0, 1))
         err = (r.vision_error if condition == "ers_vision" else r.motor_error)[0].numpy()
-        ers_figure(one, r, codec, err, f"{condition} on test sequence 0").savefig(
-            out / f"fig3_{condition}.png", dpi=100
+        save_figure(
+            ers_figure(one, r, codec, err, f"{condition} on test sequence 0"), out / f"fig3_{condition}.png", dpi=100
         )
-    representation_pca_figure(
+    fig = representation_pca_figure(
         rollout.activations,
         res["ers_vision"].select(slice(0, 1)).activations,
         info["names"],
         one["labels"][0].numpy(),
         "visual PE minimisation",
-    ).savefig(out / "fig4_ers_vision.png", dpi=100)
+    )
+    save_figure(fig, out / "fig4_ers_vision.png", dpi=100)
 
     results["machine"] = {
         "platform": platform.platform(),
