@@ -33,11 +33,12 @@ from pvmdnn.checkpointing import load_weights  # noqa: E402
 from pvmdnn.cli import PVMDNNCLI  # noqa: E402
 from pvmdnn.ers import MODALITIES, ERSConfig  # noqa: E402
 from pvmdnn.evaluation import (  # noqa: E402
-    _condition_scores,
+    condition_sums,
     experiment2_scores,
     generation_scores,
     recognition_targets,
     replay_scores,
+    scores_from_sums,
 )
 
 
@@ -93,7 +94,8 @@ def main(argv: list[str] | None = None) -> dict:
         part = slice(first, first + one["vision"].shape[0])
         first = part.stop
         scores = {
-            c: _condition_scores(r.select(part), one, codec, targets.get(c), config.window) for c, r in results.items()
+            c: scores_from_sums(condition_sums(r.select(part), one, codec, targets.get(c), config.window))
+            for c, r in results.items()
         }
         if bool((one["labels"] >= 0).all()):
             scores.update(replay_scores({k: train[k] for k in ("vision", "joints")}, one, opts.steps))

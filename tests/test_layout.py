@@ -5,7 +5,7 @@ from __future__ import annotations
 import ast
 
 import pytest
-from conftest import ROOT
+from conftest import ROOT, load_script
 
 PLAIN_TORCH = [
     "network.py",
@@ -82,3 +82,10 @@ def test_the_ers_repertoire_does_not_import_the_engine():
     assert "pvmdnn.ers.engine" not in graph["pvmdnn.ers.config"]
     assert "pvmdnn.ers.repertoire" not in graph["pvmdnn.ers.config"]
     assert "pvmdnn.ers.config" in graph["pvmdnn.ers.engine"] and "pvmdnn.ers.config" in graph["pvmdnn.ers.repertoire"]
+
+
+@pytest.mark.parametrize("script", sorted(p.stem for p in (ROOT / "scripts").glob("*.py")))
+def test_every_script_imports(script):
+    """Each script's imports resolve against the package (a moved or renamed function breaks a script here)."""
+    module = load_script(script)
+    assert callable(getattr(module, "main", None)), f"scripts/{script}.py has no main()"
