@@ -92,10 +92,7 @@ def contact_sheet(
     The plot shows the learner's recorded elbows (solid) and the demonstrator's elbows
     mapped to the learner arm that imitates them (dotted).
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from pvmdnn.plotting import plt, save_figure
 
     n, length = data.vision.shape[:2]
     steps = np.linspace(0, length - 1, frames).round().astype(int)
@@ -132,17 +129,12 @@ def contact_sheet(
             ax.set_xticklabels([])
         else:
             ax.set_xlabel(f"step ({control_dt * 1000:.0f} ms)", fontsize=7)
-    fig.savefig(path, bbox_inches="tight")
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, bbox_inches="tight")
 
 
 def test_sheet(data: SequenceData, names: list[str], path: Path, frames: int = 16) -> Path:
     """ERS test sequences: frames, noisy and clean joints, and the per-step primitive labels."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from pvmdnn.plotting import plt, save_figure
 
     n, length = data.vision.shape[:2]
     steps = np.linspace(0, length - 1, frames).round().astype(int)
@@ -172,9 +164,7 @@ def test_sheet(data: SequenceData, names: list[str], path: Path, frames: int = 1
         ax.set_xlim(0, length - 1)
         ax.tick_params(labelsize=6)
         ax.legend(fontsize=5, ncol=4, loc="lower right", frameon=False)
-    fig.savefig(path, bbox_inches="tight")
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, bbox_inches="tight")
 
 
 def write_gifs(data: SequenceData, folder: Path, scale: int = 4, control_dt: float = 0.05) -> list[Path]:
