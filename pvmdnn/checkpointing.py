@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import os
 from typing import Any
 
@@ -49,6 +50,17 @@ def load_weights(model: torch.nn.Module, path: str | os.PathLike) -> dict[str, A
     except RuntimeError as e:
         raise ValueError(f"{path} does not fit the model: {e}") from e
     return checkpoint
+
+
+def weights_digest(model: torch.nn.Module) -> str:
+    """SHA-256 of ``model``'s state dict (names, dtypes, shapes and values): equal for the same weights,
+    whatever checkpoint file or path they were loaded from."""
+    h = hashlib.sha256()
+    for name, tensor in sorted(model.state_dict().items()):
+        t = tensor.detach().cpu().contiguous()
+        h.update(f"{name}|{t.dtype}|{tuple(t.shape)}|".encode())
+        h.update(t.view(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()
 
 
 SIZE_KEYS = ("image_size", "num_joints", "softmax_units", "num_sequences", "visual", "proprio")

@@ -150,6 +150,52 @@ def test_a_resumed_evaluation_computes_only_the_missing_rows(first, run_dir, tmp
     assert f"{sum(values) / 2:.3f} ({min(values):.3f}–{max(values):.3f})" in line
 
 
+def test_a_run_retrained_in_the_same_folder_is_scored_again(first, run_dir, tmp_path, monkeypatch):
+    """Records carry a digest of the weights: new weights under the same checkpoint path are not taken as done."""
+    import torch
+
+    done, before = first
+    copy = tmp_path / "run"
+    shutil.copytree(run_dir, copy)
+    out = tmp_path / "ablation.json"
+    out.write_text(done.read_text().replace(str(run_dir), str(copy)))  # the records, as if made in the copy
+    records = json.loads(out.read_text())["records"]
+    calls = []
+    original = scoring.ers_scores
+
+    def counted(*args, **kwargs):
+        calls.append(1)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(scoring, "ers_scores", counted)
+    args = ["--run", str(copy), "--ckpt", "last", "--draws", "1", "--out", str(out), "--no-progress"]
+    assert evaluate.main(args) == records and calls == []  # the same weights: nothing to do
+    ckpt = copy / "checkpoints" / "last.ckpt"
+    state = torch.load(ckpt, map_location="cpu", weights_only=False)
+    name = next(k for k, v in state["state_dict"].items() if v.is_floating_point())
+    state["state_dict"][name] = state["state_dict"][name] + 0.01  # "retrained": other weights, the same file
+    torch.save(state, ckpt)
+    again = evaluate.main(args)
+    assert len(calls) == len(before)
+    assert {r["settings"]["weights"] for r in again}.isdisjoint({r["settings"]["weights"] for r in before})
+
+
+def test_the_weights_digest_follows_the_values_not_the_object():
+    import torch
+
+    from pvmdnn.checkpointing import weights_digest
+
+    a, b = torch.nn.Linear(3, 2), torch.nn.Linear(3, 2)
+    assert weights_digest(a) != weights_digest(b)
+    b.load_state_dict(a.state_dict())
+    assert weights_digest(a) == weights_digest(b)
+    with torch.no_grad():
+        b.bias[0] += 1e-6
+    assert weights_digest(a) != weights_digest(b)
+    before = weights_digest(a)
+    assert weights_digest(a.double()) != before  # the same values in another dtype are other weights
+
+
 def test_runs_mode_compares_trainings_on_the_plain_and_the_full_rows(run_dir, tmp_path):
     copy = tmp_path / "copy"
     shutil.copytree(run_dir, copy)

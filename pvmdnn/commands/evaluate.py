@@ -9,7 +9,7 @@
 ``trainer.test`` scores the test split (:func:`~pvmdnn.scoring.ers_scores`,
 all four conditions, the run's ``test_steps``) and appended to the JSON results file at once, so an
 interrupted evaluation resumes where it stopped: rows already in the file (same run, row, split,
-draw and settings) are not recomputed. A Markdown table (mean and min-max over the draws) is
+draw, settings and weights) are not recomputed; a run retrained in the same folder is scored again. A Markdown table (mean and min-max over the draws) is
 printed and written beside the JSON file.
 
 Grids (:data:`GRIDS`) are data: row name -> ERS overrides, applied to the run's own ERS settings
@@ -38,7 +38,7 @@ from tqdm import tqdm
 from datamodules.sequence_datamodule import draws_of
 from datamodules.sequences import write_json_atomic
 from pvmdnn import scoring
-from pvmdnn.checkpointing import load_weights
+from pvmdnn.checkpointing import load_weights, weights_digest
 from pvmdnn.cli import PVMDNNCLI, ArgumentParser, find_checkpoint, run_script, upgrade_run_config
 from pvmdnn.ers import MODALITIES, ERSConfig
 from pvmdnn.ers.config import CONDITION_KEYS, PAPER_KEYS, SHARED_KEYS
@@ -267,11 +267,18 @@ def evaluate(
         if missing:
             raise SystemExit(f"--draws {missing}: the {split} split holds draws {available}")
         train, gestures = dm.training_batch(), dm.sequence_info["gesture"]
+        digest = weights_digest(model)
         todo = []
         for name, row in rows.items():
             config, layers = row_settings(model, row)
             settings = _plain(
-                {"ers": dataclasses.asdict(config), RECOGNITION: layers, "steps": model.test_steps, "ckpt": str(path)}
+                {
+                    "ers": dataclasses.asdict(config),
+                    RECOGNITION: layers,
+                    "steps": model.test_steps,
+                    "ckpt": str(path),
+                    "weights": digest,  # a run retrained in the same folder is scored again
+                }
             )
             for draw in chosen:
                 key = (str(run_dir), name, split, int(draw))
