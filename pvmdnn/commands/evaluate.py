@@ -9,8 +9,8 @@
 ``trainer.test`` scores the test split (:func:`~pvmdnn.scoring.ers_scores`,
 all four conditions, the run's ``test_steps``) and appended to the JSON results file at once, so an
 interrupted evaluation resumes where it stopped: rows already in the file (same run, row, split,
-draw, settings and weights) are not recomputed; a run retrained in the same folder is scored again. A Markdown table (mean and min-max over the draws) is
-printed and written beside the JSON file.
+draw, settings and weights) are not recomputed; a run retrained in the same folder is scored again.
+A Markdown table (mean and min-max over the draws) is printed and written beside the JSON file.
 
 Grids (:data:`GRIDS`) are data: row name -> ERS overrides, applied to the run's own ERS settings
 (``base: run``, the default) or to the paper's plain ERS at the run's window, iterations and lr
