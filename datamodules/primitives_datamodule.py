@@ -37,7 +37,7 @@ class PrimitivesDataModule(SequenceDataModule):
 
     Three splits. The training file (16 primitives) is also the file of the validation
     loss (the paper validates on its training primitives). ``val_ers.npz`` holds the ERS
-    sequences of ``val_seed``, the *validation* split on which ERS settings are chosen
+    sequences of ``val_seed`` (one draw, or several), the *validation* split on which ERS settings are chosen
     (``callbacks.ERSEvaluation``); ``test.npz`` the draws of ``test_seeds`` (new primitive
     orders, time warps and noise; per-sequence ``draw``), the *test* split that
     ``trainer.test`` scores. The generator settings are those of
@@ -67,8 +67,9 @@ class PrimitivesDataModule(SequenceDataModule):
         test_segments: Primitives per ERS sequence.
         noise_std: Noise on the ERS joints (degrees).
         time_jitter: Time-warp std of the ERS segments (steps).
-        val_seed: Seed of the validation draw (order, warps and noise); ``None``: no validation split.
-        test_seeds: Seeds of the test draws, never ``val_seed`` (``None``: ``[1, 2, 3]``); ``[]``: no test split.
+        val_seed: Seed of the validation draw (order, warps and noise), or a list of seeds for several
+            validation draws; ``None``: no validation split.
+        test_seeds: Seeds of the test draws, never a ``val_seed`` (``None``: ``[1, 2, 3]``); ``[]``: no test split.
         softmax_units: Softmax units per joint (S).
         batch_size: Sequences per batch; ``None``: all in one batch.
         codec_low: Lowest softmax reference angle (degrees).
@@ -104,7 +105,7 @@ class PrimitivesDataModule(SequenceDataModule):
         test_segments: int = 4,
         noise_std: float = 2.0,
         time_jitter: float = 2.0,
-        val_seed: int | None = 0,
+        val_seed: int | list[int] | None = 0,
         test_seeds: list[int] | None = None,
         softmax_units: int = 10,
         batch_size: int | None = None,

@@ -164,3 +164,9 @@ def test_a_saved_config_of_an_earlier_version_is_read_upgraded_and_left_unchange
     assert cli.config.data.init_args.val_seed == 0
     assert cli.run_folders()[0] == saved.parent  # where --ckpt_path best / last looks
     assert saved.read_bytes() == before
+
+
+@pytest.mark.parametrize(("value", "expected"), [("0", 0), ("[0, 4, 5]", [0, 4, 5]), ("null", None)])
+def test_val_seed_is_one_seed_or_a_list_of_seeds_on_the_command_line(value, expected):
+    cli = ParseOnlyCLI(args=["--config", str(ROOT / "configs" / "quick.yaml"), "--data.init_args.val_seed", value])
+    assert cli.config.data.init_args.val_seed == expected

@@ -78,6 +78,22 @@ def test_the_training_file_does_not_depend_on_the_seeds(simulated, tmp_path):
         np.testing.assert_array_equal(ones.split_batch("test")[key], simulated.split_batch("test", draw=1)[key])
 
 
+def test_several_validation_draws_are_the_draws_of_their_seeds(simulated, tmp_path):
+    """val_seed: [0, 4] is the draw of seed 0 (the default validation) followed by the draw of seed 4."""
+    two = PrimitivesDataModule(data_dir=str(tmp_path), **{**KW, "val_seed": [0, 4]})
+    two.prepare_data()
+    assert draws_of(two.val_ers_data).tolist() == [0, 0, 4, 4]
+    assert two.val_ers_data.idxd.tolist() == [0, 1, 2, 3]
+    for key in ("vision", "joints", "labels"):
+        np.testing.assert_array_equal(two.split_batch("val", draw=0)[key], simulated.split_batch("val")[key])
+    assert not np.array_equal(two.split_batch("val", draw=4)["joints"], two.split_batch("val", draw=0)["joints"])
+    # the test split is the same three draws as with one validation draw
+    np.testing.assert_array_equal(two.split_batch("test")["joints"], simulated.split_batch("test")["joints"])
+    assert PrimitiveConfig(val_seed=0).cache_key() == PrimitiveConfig().cache_key()
+    assert PrimitiveConfig(val_seed=[0, 4]).cache_key() != PrimitiveConfig().cache_key()
+    assert PrimitiveConfig(val_seed=[]).val_seeds == [] and PrimitiveConfig(val_seed=None).val_seeds == []
+
+
 def test_a_corrupt_validation_file_is_regenerated(simulated, tmp_path):
     dm = PrimitivesDataModule(data_dir=str(tmp_path), **KW)
     dm.prepare_data()
@@ -96,6 +112,9 @@ def test_a_corrupt_validation_file_is_regenerated(simulated, tmp_path):
         ({"val_seed": 1, "test_seeds": [1, 2]}, "contains val_seed"),
         ({"test_seeds": [2, 2]}, "duplicates"),
         ({"test_seeds": [-1]}, ">= 0"),
+        ({"val_seed": [0, 5], "test_seeds": [1, 5]}, r"contains val_seed \[5\]"),
+        ({"val_seed": [0, 0]}, "val_seed contains duplicates"),
+        ({"val_seed": [0, -2]}, ">= 0"),
     ],
 )
 def test_seed_settings_are_checked(settings, match):

@@ -39,7 +39,7 @@ and the seed also sets the time warps and the noise. ``labels`` (N, L) give the
 primitive index (into the training file's order) of every step, ``gesture_labels``
 (N, L) the gesture type index, ``draw`` (N,) the seed of each sequence.
 
-Splits. The training primitives do not depend on any seed. The draw of ``val_seed``
+Splits. The training primitives do not depend on any seed. The draw (or draws) of ``val_seed``
 is the *validation* split (``val_ers.npz``: ERS settings are chosen on it); the draws
 of ``test_seeds`` (other seeds: other orders, warps and noise) are the *test* split
 (``test.npz``, the draws concatenated), which is only reported.
@@ -118,6 +118,8 @@ def _cast(value: Any, type_str: str) -> Any:
     """Normalise a config value to its annotated type (so 60 and 60.0 hash alike)."""
     if value is None:
         return None
+    if type_str.startswith("int | list[int]"):  # one seed or several
+        return [int(v) for v in value] if isinstance(value, (list, tuple)) else int(value)
     if type_str.startswith("float"):
         return float(value)
     if type_str.startswith("int"):
@@ -159,9 +161,10 @@ class PrimitiveConfig:
         test_segments: Primitives concatenated in one ERS sequence.
         noise_std: Std of the Gaussian noise added to the ERS joints (degrees).
         time_jitter: Std of the smooth time warp of each ERS segment (steps).
-        val_seed: Seed of the validation draw (permutation, time warps and noise); ``None``: no
+        val_seed: Seed of the validation draw (permutation, time warps and noise), or a list of seeds
+            for several validation draws (concatenated in that order); ``None`` or ``[]``: no
             validation ERS file.
-        test_seeds: Seeds of the test draws, none equal to ``val_seed``; ``[]``: no test file.
+        test_seeds: Seeds of the test draws, none equal to a ``val_seed``; ``[]``: no test file.
         codec_low: Lowest softmax reference angle (degrees).
         codec_high: Highest softmax reference angle (degrees).
         codec_units: Softmax units per joint (S).
@@ -191,7 +194,7 @@ class PrimitiveConfig:
     test_segments: int = 4
     noise_std: float = 2.0
     time_jitter: float = 2.0
-    val_seed: int | None = 0
+    val_seed: int | list[int] | None = 0
     test_seeds: list[int] = dataclasses.field(default_factory=lambda: [1, 2, 3])
     codec_low: float = 0.0
     codec_high: float = 120.0
@@ -248,14 +251,16 @@ class PrimitiveConfig:
                 f"need num_test_sequences >= 0 and test_segments >= 1, got {self.num_test_sequences}, "
                 f"{self.test_segments}"
             )
-        seeds = ([] if self.val_seed is None else [self.val_seed]) + list(self.test_seeds)
+        seeds = self.val_seeds + list(self.test_seeds)
         if any(x < 0 for x in seeds):
             raise ValueError(f"val_seed and test_seeds must be >= 0, got {self.val_seed} and {self.test_seeds}")
-        if len(set(self.test_seeds)) != len(self.test_seeds):
-            raise ValueError(f"test_seeds contains duplicates: {self.test_seeds}")
-        if self.val_seed in self.test_seeds:
+        for key, values in (("val_seed", self.val_seeds), ("test_seeds", list(self.test_seeds))):
+            if len(set(values)) != len(values):
+                raise ValueError(f"{key} contains duplicates: {values}")
+        shared = sorted(set(self.val_seeds) & set(self.test_seeds))
+        if shared:
             raise ValueError(
-                f"test_seeds {self.test_seeds} contains val_seed ({self.val_seed}): the test draws must be "
+                f"test_seeds {self.test_seeds} contains val_seed {shared}: the test draws must be "
                 "sequences the validation never saw"
             )
         if self.noise_std < 0 or self.time_jitter < 0:
@@ -263,6 +268,13 @@ class PrimitiveConfig:
         SoftmaxCodec(self.codec_low, self.codec_high, self.codec_units, self.codec_width)
 
     # ------------------------------------------------------------------ derived
+    @property
+    def val_seeds(self) -> list[int]:
+        """The seeds of the validation draws, in file order (``[]``: no validation split)."""
+        if self.val_seed is None:
+            return []
+        return list(self.val_seed) if isinstance(self.val_seed, list) else [self.val_seed]
+
     @property
     def names(self) -> list[str]:
         """Names of the generated training primitives, in file order."""
@@ -567,7 +579,7 @@ def test_segment_orders(cfg: PrimitiveConfig) -> np.ndarray:
     Returns:
         (draws * num_test_sequences, test_segments) int64, the seeded permutations of :func:`simulate_draw`.
     """
-    seeds = ([cfg.val_seed] if cfg.val_seed is not None else []) + list(cfg.test_seeds)
+    seeds = cfg.val_seeds + list(cfg.test_seeds)
     orders = [
         ers_segment_order(len(cfg.names), cfg.num_test_sequences, cfg.test_segments, _draw_generators(seed)[0])
         for seed in seeds
@@ -664,10 +676,10 @@ def concatenate_draws(draws: list[dict[str, np.ndarray]]) -> dict[str, np.ndarra
 
 
 def simulate_validation(cfg: PrimitiveConfig) -> dict[str, np.ndarray]:
-    """The validation split: the draw of ``cfg.val_seed``."""
-    if cfg.val_seed is None:
-        raise ValueError("val_seed is null: there is no validation draw to simulate")
-    return simulate_draw(cfg, cfg.val_seed)
+    """The validation split: the draw of ``cfg.val_seed`` (the draws, concatenated, of a list of seeds)."""
+    if not cfg.val_seeds:
+        raise ValueError(f"val_seed is {cfg.val_seed}: there is no validation draw to simulate")
+    return concatenate_draws([simulate_draw(cfg, seed) for seed in cfg.val_seeds])
 
 
 def simulate_test(cfg: PrimitiveConfig) -> dict[str, np.ndarray]:
@@ -677,17 +689,13 @@ def simulate_test(cfg: PrimitiveConfig) -> dict[str, np.ndarray]:
     return concatenate_draws([simulate_draw(cfg, seed) for seed in cfg.test_seeds])
 
 
-SPLIT_SEEDS = {"train": lambda cfg: [], "val_ers": lambda cfg: [cfg.val_seed], "test": lambda cfg: list(cfg.test_seeds)}
+SPLIT_SEEDS = {"train": lambda cfg: [], "val_ers": lambda cfg: cfg.val_seeds, "test": lambda cfg: list(cfg.test_seeds)}
 
 
 def split_files(cfg: PrimitiveConfig) -> tuple[str, ...]:
     """The files (splits) these settings make: ``train``, then ``val_ers`` and ``test`` where asked for."""
     ers = cfg.num_test_sequences > 0
-    return (
-        ("train",)
-        + (("val_ers",) if ers and cfg.val_seed is not None else ())
-        + (("test",) if ers and cfg.test_seeds else ())
-    )
+    return ("train",) + (("val_ers",) if ers and cfg.val_seeds else ()) + (("test",) if ers and cfg.test_seeds else ())
 
 
 def _sidecar(cfg: PrimitiveConfig, split: str, arrays: dict[str, np.ndarray], seconds: float) -> dict[str, Any]:
