@@ -73,6 +73,30 @@ def test_the_ablation_rows_are_the_plain_ers_each_extension_alone_and_all(first)
     assert rows["paper + recognition_layers"]["recognition_layers"] == json.loads(json.dumps(eval_layers()))
 
 
+def test_the_leave_one_out_rows_are_the_run_s_ers_without_each_extension(run_dir):
+    model, _, _ = evaluate.load_run(run_dir, "last", [])
+    rows = evaluate.GRIDS["leave_one_out"](model)
+    assert list(rows) == [
+        evaluate.FULL,
+        "run's without layers",
+        "run's without start_intentions",
+        "run's without recognition_layers",
+        evaluate.PLAIN,
+    ]
+    settings = {name: evaluate.row_settings(model, row) for name, row in rows.items()}
+    full, full_layers = settings[evaluate.FULL]
+    assert full.extensions_mapping() == {"motor": {"layers": ["VS", "PF", "PM", "PS"], "start_intentions": True}}
+    assert settings["run's without layers"][0].extensions_mapping() == {"motor": {"start_intentions": True}}
+    assert settings["run's without start_intentions"][0].extensions_mapping() == {
+        "motor": {"layers": ["VS", "PF", "PM", "PS"]}
+    }
+    without_layers, recognition = settings["run's without recognition_layers"]
+    assert without_layers.resolved() == full.resolved() and recognition == ["VS", "PS"] and full_layers == eval_layers()
+    for name, (config, _) in settings.items():  # the paper's window, iterations and lr in every row
+        assert (config.window, config.iterations, config.lr) == (4, 3, 0.1), name
+    assert settings[evaluate.PLAIN][0].extensions is None
+
+
 def test_a_record_of_the_flat_ers_layout_still_matches_its_settings():
     """Records written before ERSConfig had its extensions object are not scored again on resume."""
     flat = {"window": 4, "iterations": 3, "lr": 0.1, "layers": {"motor": ["VS", "PF", "PM", "PS"]}}

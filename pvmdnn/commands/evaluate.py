@@ -1,6 +1,6 @@
 """Held-out ERS evaluation of trained runs, per draw of the test (or validation) split.
 
-    pvmdnn-evaluate --run RUN_DIR [--ckpt best|last|PATH] [--grid ablation|iterations]
+    pvmdnn-evaluate --run RUN_DIR [--ckpt best|last|PATH] [--grid ablation|leave_one_out|iterations|convergence]
         [--split test|val] [--draws 1,2,3] [--out FILE.json]
     pvmdnn-evaluate --runs RUN_A RUN_B ... --out FILE.json [--split ...] [--draws ...]
 
@@ -16,8 +16,8 @@ Grids (:data:`GRIDS`) are data: row name -> ERS overrides, applied to the run's 
 (``base: run``, the default) or to the paper's plain ERS at the run's window, iterations and lr
 (``base: paper``); ``recognition_layers`` may be given too. ``ablation`` is made from the run's
 config: the paper's plain ERS, each extension of the run's ERS added to it alone, then all of the
-run's. ``--runs`` compares trainings on the plain and the full rows. Further arguments go to the
-LightningCLI (e.g. ``--data.init_args.data_dir DIR``).
+run's; ``leave_one_out`` the run's ERS without each of them. ``--runs`` compares trainings on the plain
+and the full rows. Further arguments go to the LightningCLI (e.g. ``--data.init_args.data_dir DIR``).
 """
 
 from __future__ import annotations
@@ -109,6 +109,34 @@ def ablation_grid(model) -> dict[str, Row]:
     return rows
 
 
+def _without(config: ERSConfig, keys: tuple[str, ...]) -> Row:
+    """The overrides that give ``config`` with these keys at the paper's setting (dropped from ``extensions``)."""
+    if all(k in PAPER_KEYS for k in keys):
+        paper = ERSConfig()
+        return {k: getattr(paper, k) for k in keys}
+    ext = config.extensions_mapping() or {}
+    out = {k: v for k, v in ext.items() if k not in keys and k not in MODALITIES}
+    for m in MODALITIES:
+        block = {k: v for k, v in (ext.get(m) or {}).items() if k not in keys}
+        if block:
+            out[m] = block
+    return {"extensions": out or None}
+
+
+def leave_one_out_grid(model) -> dict[str, Row]:
+    """The run's ERS, the run's without each of its extensions (that one at the paper's setting), then the
+    paper's plain ERS: what each extension adds to the others, where the ablation grid gives what it adds alone."""
+    run, paper = model.ers_config, ERSConfig()
+    rows: dict[str, Row] = {FULL: {"base": "run"}}
+    for name, keys in extension_groups().items():
+        if any(_differs(_setting(run, k), _setting(paper, k)) for k in keys):
+            rows[f"run's without {name}"] = {"base": "run", **_without(run, keys)}
+    if _differs(model.recognition_layers, list(SLOW_LAYERS)):
+        rows[f"run's without {RECOGNITION}"] = {"base": "run", RECOGNITION: list(SLOW_LAYERS)}
+    rows[PLAIN] = {"base": "paper"}
+    return rows
+
+
 def compare_grid(model) -> dict[str, Row]:
     """The rows ``--runs`` compares trainings on: the paper's plain ERS and the run's own."""
     return {PLAIN: {"base": "paper"}, FULL: {"base": "run"}}
@@ -119,6 +147,7 @@ FIXED: Row = {"stop_improvement": 0.0, "stop_error": 0.0}
 #: Grid name -> rows (or a function of the model giving them).
 GRIDS: dict[str, dict[str, Row] | Callable[[Any], dict[str, Row]]] = {
     "ablation": ablation_grid,
+    "leave_one_out": leave_one_out_grid,
     # trainer.test's time against its scores at the paper's window: fixed iterations and the convergence test
     # (ers.extensions.stop_improvement over stop_patience = 5 updates, at most 50), cheapest rows first
     "iterations": {
