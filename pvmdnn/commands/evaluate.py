@@ -83,30 +83,23 @@ def _setting(config: ERSConfig, key: str) -> Any:
     return getattr(config, key)
 
 
+def _extensions_where(config: ERSConfig, keep: Callable[[str], bool]) -> dict[str, Any]:
+    """``config``'s ``extensions`` mapping with only the keys ``keep`` accepts, at the top level and in each
+    condition's block (empty blocks dropped)."""
+    ext = config.extensions_mapping() or {}
+    out = {k: v for k, v in ext.items() if k not in MODALITIES and keep(k)}
+    for m in MODALITIES:
+        block = {k: v for k, v in (ext.get(m) or {}).items() if keep(k)}
+        if block:
+            out[m] = block
+    return out
+
+
 def _only(config: ERSConfig, keys: tuple[str, ...]) -> Row:
     """The overrides that give the paper's ERS these keys of ``config`` (an ``extensions`` mapping of them)."""
     if all(k in PAPER_KEYS for k in keys):
         return {k: getattr(config, k) for k in keys}
-    ext = config.extensions_mapping() or {}
-    out = {k: v for k, v in ext.items() if k in keys}
-    for m in MODALITIES:
-        block = {k: v for k, v in (ext.get(m) or {}).items() if k in keys}
-        if block:
-            out[m] = block
-    return {"extensions": out}
-
-
-def ablation_grid(model) -> dict[str, Row]:
-    """The paper's plain ERS, the paper's plus each of the run's ERS extensions alone, then all of the run's."""
-    run, paper = model.ers_config, ERSConfig()
-    rows: dict[str, Row] = {PLAIN: {"base": "paper"}}
-    for name, keys in extension_groups().items():
-        if any(_differs(_setting(run, k), _setting(paper, k)) for k in keys):
-            rows[f"paper + {name}"] = {"base": "paper", **_only(run, keys)}
-    if _differs(model.recognition_layers, list(SLOW_LAYERS)):
-        rows[f"paper + {RECOGNITION}"] = {"base": "paper", RECOGNITION: model.recognition_layers}
-    rows[FULL] = {"base": "run"}
-    return rows
+    return {"extensions": _extensions_where(config, lambda k: k in keys)}
 
 
 def _without(config: ERSConfig, keys: tuple[str, ...]) -> Row:
@@ -114,23 +107,33 @@ def _without(config: ERSConfig, keys: tuple[str, ...]) -> Row:
     if all(k in PAPER_KEYS for k in keys):
         paper = ERSConfig()
         return {k: getattr(paper, k) for k in keys}
-    ext = config.extensions_mapping() or {}
-    out = {k: v for k, v in ext.items() if k not in keys and k not in MODALITIES}
-    for m in MODALITIES:
-        block = {k: v for k, v in (ext.get(m) or {}).items() if k not in keys}
-        if block:
-            out[m] = block
-    return {"extensions": out or None}
+    return {"extensions": _extensions_where(config, lambda k: k not in keys) or None}
+
+
+def _extended(model) -> list[tuple[str, tuple[str, ...]]]:
+    """The extension groups (:func:`extension_groups`) in which the run's ERS differs from the paper's."""
+    run, paper = model.ers_config, ERSConfig()
+    groups = extension_groups().items()
+    return [(name, keys) for name, keys in groups if any(_differs(_setting(run, k), _setting(paper, k)) for k in keys)]
+
+
+def ablation_grid(model) -> dict[str, Row]:
+    """The paper's plain ERS, the paper's plus each of the run's ERS extensions alone, then all of the run's."""
+    rows: dict[str, Row] = {PLAIN: {"base": "paper"}}
+    for name, keys in _extended(model):
+        rows[f"paper + {name}"] = {"base": "paper", **_only(model.ers_config, keys)}
+    if _differs(model.recognition_layers, list(SLOW_LAYERS)):
+        rows[f"paper + {RECOGNITION}"] = {"base": "paper", RECOGNITION: model.recognition_layers}
+    rows[FULL] = {"base": "run"}
+    return rows
 
 
 def leave_one_out_grid(model) -> dict[str, Row]:
     """The run's ERS, the run's without each of its extensions (that one at the paper's setting), then the
     paper's plain ERS: what each extension adds to the others, where the ablation grid gives what it adds alone."""
-    run, paper = model.ers_config, ERSConfig()
     rows: dict[str, Row] = {FULL: {"base": "run"}}
-    for name, keys in extension_groups().items():
-        if any(_differs(_setting(run, k), _setting(paper, k)) for k in keys):
-            rows[f"run's without {name}"] = {"base": "run", **_without(run, keys)}
+    for name, keys in _extended(model):
+        rows[f"run's without {name}"] = {"base": "run", **_without(model.ers_config, keys)}
     if _differs(model.recognition_layers, list(SLOW_LAYERS)):
         rows[f"run's without {RECOGNITION}"] = {"base": "run", RECOGNITION: list(SLOW_LAYERS)}
     rows[PLAIN] = {"base": "paper"}
