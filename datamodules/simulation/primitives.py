@@ -251,8 +251,7 @@ class PrimitiveConfig:
                 f"need num_test_sequences >= 0 and test_segments >= 1, got {self.num_test_sequences}, "
                 f"{self.test_segments}"
             )
-        seeds = self.val_seeds + list(self.test_seeds)
-        if any(x < 0 for x in seeds):
+        if any(x < 0 for x in self.ers_seeds):
             raise ValueError(f"val_seed and test_seeds must be >= 0, got {self.val_seed} and {self.test_seeds}")
         for key, values in (("val_seed", self.val_seeds), ("test_seeds", list(self.test_seeds))):
             if len(set(values)) != len(values):
@@ -274,6 +273,11 @@ class PrimitiveConfig:
         if self.val_seed is None:
             return []
         return list(self.val_seed) if isinstance(self.val_seed, list) else [self.val_seed]
+
+    @property
+    def ers_seeds(self) -> list[int]:
+        """The seeds of every ERS draw: the validation draws, then the test draws."""
+        return self.val_seeds + list(self.test_seeds)
 
     @property
     def names(self) -> list[str]:
@@ -579,10 +583,9 @@ def test_segment_orders(cfg: PrimitiveConfig) -> np.ndarray:
     Returns:
         (draws * num_test_sequences, test_segments) int64, the seeded permutations of :func:`simulate_draw`.
     """
-    seeds = cfg.val_seeds + list(cfg.test_seeds)
     orders = [
         ers_segment_order(len(cfg.names), cfg.num_test_sequences, cfg.test_segments, _draw_generators(seed)[0])
-        for seed in seeds
+        for seed in cfg.ers_seeds
     ]
     return np.concatenate(orders) if orders else np.zeros((0, cfg.test_segments), dtype=np.int64)
 
@@ -675,18 +678,21 @@ def concatenate_draws(draws: list[dict[str, np.ndarray]]) -> dict[str, np.ndarra
     return out
 
 
+def simulate_draws(cfg: PrimitiveConfig, seeds: list[int], problem: str) -> dict[str, np.ndarray]:
+    """The draws of ``seeds``, concatenated in that order; ``ValueError(problem)`` when there are none."""
+    if not seeds:
+        raise ValueError(problem)
+    return concatenate_draws([simulate_draw(cfg, seed) for seed in seeds])
+
+
 def simulate_validation(cfg: PrimitiveConfig) -> dict[str, np.ndarray]:
     """The validation split: the draw of ``cfg.val_seed`` (the draws, concatenated, of a list of seeds)."""
-    if not cfg.val_seeds:
-        raise ValueError(f"val_seed is {cfg.val_seed}: there is no validation draw to simulate")
-    return concatenate_draws([simulate_draw(cfg, seed) for seed in cfg.val_seeds])
+    return simulate_draws(cfg, cfg.val_seeds, f"val_seed is {cfg.val_seed}: there is no validation draw to simulate")
 
 
 def simulate_test(cfg: PrimitiveConfig) -> dict[str, np.ndarray]:
     """The test split: the draws of ``cfg.test_seeds``, concatenated in that order."""
-    if not cfg.test_seeds:
-        raise ValueError("test_seeds is empty: there is no test draw to simulate")
-    return concatenate_draws([simulate_draw(cfg, seed) for seed in cfg.test_seeds])
+    return simulate_draws(cfg, list(cfg.test_seeds), "test_seeds is empty: there is no test draw to simulate")
 
 
 SPLIT_SEEDS = {"train": lambda cfg: [], "val_ers": lambda cfg: cfg.val_seeds, "test": lambda cfg: list(cfg.test_seeds)}
