@@ -9,7 +9,9 @@ and the two entrainment baselines, beside the yardsticks ``primitive_mean`` and 
 :func:`pvmdnn.evaluation.replay_scores`; labelled files only) and ``own_mean_frame`` (the scored frames'
 own mean frame at every step), and Experiment 1 on the training sequences. ``--layers`` takes
 the per-condition layers (``ers.extensions.<condition>.layers``) as a YAML/JSON mapping (e.g.
-``'{vision: [VF, VM, VS, PS], motor: [PF, PM, PS, VS]}'``).
+``'{vision: [VF, VM, VS, PS], motor: [PF, PM, PS, VS]}'``) for the paper's ERS; ``--ers run`` scores
+the run's own ERS settings instead (``model.ers`` with its extensions, and its ``recognition_layers``),
+as ``trainer.test`` does, with ``--window`` / ``--iterations`` / ``--lr`` replacing the run's where given.
 Other ``--key value`` arguments go to the CLI (e.g. ``--data.init_args.codec_width``).
 """
 
@@ -36,18 +38,20 @@ from pvmdnn.evaluation import (  # noqa: E402
     condition_sums,
     experiment2_scores,
     generation_scores,
-    recognition_targets,
     replay_scores,
     scores_from_sums,
 )
+from pvmdnn.network import SLOW_LAYERS  # noqa: E402
+from pvmdnn.scoring import ers_references  # noqa: E402
 
 
 def parse(argv: list[str] | None) -> tuple[argparse.Namespace, list[str]]:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--tests", nargs="+", required=True, help="ERS test .npz files (one draw each)")
-    p.add_argument("--window", type=int, default=30)
-    p.add_argument("--iterations", type=int, default=50)
-    p.add_argument("--lr", type=float, default=0.1)
+    p.add_argument("--ers", choices=("paper", "run"), default="paper", help="the paper's ERS or the run's own")
+    p.add_argument("--window", type=int, default=None, help="W (default: the paper's 30, or the run's)")
+    p.add_argument("--iterations", type=int, default=None, help="per step (default: the paper's 50, or the run's)")
+    p.add_argument("--lr", type=float, default=None, help="ERS Adam lr (default: the paper's 0.1, or the run's)")
     p.add_argument("--steps", type=int, default=None, help="ERS steps per sequence (default: all)")
     p.add_argument("--layers", type=yaml.safe_load, default=None, help="condition -> layers (YAML)")
     p.add_argument("--out", default=None, help="write the scores as JSON here")
@@ -72,11 +76,18 @@ def main(argv: list[str] | None = None) -> dict:
     load_weights(cli.model, cli.config["ckpt_path"])
     model, dm = cli.model.eval(), cli.datamodule
     net, codec = model.network, dm.codec  # the data's codec (fitted where the file has none)
-    extra = {m: {"layers": list(v)} for m, v in opts.layers.items()} if opts.layers else None
-    config = ERSConfig(window=opts.window, iterations=opts.iterations, lr=opts.lr, extensions=extra)
+    if opts.ers == "run":
+        if opts.layers:
+            raise SystemExit("--layers sets the paper's ERS layers; with --ers run the run's own are used")
+        base, layers = model.ers_config, model.recognition_layers
+    else:
+        extra = {m: {"layers": list(v)} for m, v in opts.layers.items()} if opts.layers else None
+        base, layers = ERSConfig(extensions=extra), list(SLOW_LAYERS)
+    given = {"window": opts.window, "iterations": opts.iterations, "lr": opts.lr}
+    config = base.replace(**{k: v for k, v in given.items() if v is not None})
     train = dm.training_batch()
     exp1, _ = generation_scores(net, codec, train)
-    targets = recognition_targets(net, train, dm.sequence_info["gesture"])
+    targets, subspace = ers_references(net, train, dm.sequence_info["gesture"], config, layers)
     # every file's sequences in one batch (ERS treats batch elements independently; one batch is far
     # cheaper than one run per file), then scored file by file
     batches = [SequenceDataset(dm._load_like_train(path), codec).as_batch() for path in opts.tests]
@@ -85,7 +96,7 @@ def main(argv: list[str] | None = None) -> dict:
         raise SystemExit(f"--tests: the files have sequences of different lengths {sorted(lengths)}")
     batch = {k: torch.cat([b[k] for b in batches]) for k in batches[0]}
     start = time.perf_counter()
-    _, results = experiment2_scores(net, codec, batch, config, targets, steps=opts.steps)
+    _, results = experiment2_scores(net, codec, batch, config, targets, steps=opts.steps, subspace=subspace)
     print(f"{len(opts.tests)} files, {batch['vision'].shape[0]} sequences: {time.perf_counter() - start:.0f} s")
     per_file: dict[str, dict] = {}
     labelled = [p for p, b in zip(opts.tests, batches, strict=True) if bool((b["labels"] >= 0).all())]
@@ -117,7 +128,7 @@ def main(argv: list[str] | None = None) -> dict:
     )
     print(
         f"over {len(pooled)} draws, W={config.window}, {config.iterations} iterations, lr {config.lr}, "
-        f"steps {opts.steps}, layers {dict((m, config.layers_for(m)) for m in MODALITIES)}:"
+        f"steps {opts.steps}, layers {dict((m, config.layers_for(m)) for m in MODALITIES)}, ers {opts.ers}:"
     )
     for c, m in summary.items():
         print(f"  {c:<16}" + "  ".join(f"{k} {mu:.4f} ± {sd:.4f}" for k, (mu, sd) in m.items()))

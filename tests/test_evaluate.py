@@ -238,6 +238,29 @@ def test_runs_mode_compares_trainings_on_the_plain_and_the_full_rows(run_dir, tm
     assert table.splitlines()[0].startswith("| run | ERS | draws |") and str(copy) in table
 
 
+def test_ers_from_scores_a_run_under_another_config_s_ers(run_dir, tmp_path):
+    """A copy of the run whose config has the paper's ERS, scored --ers_from the run: the run's own rows."""
+    import yaml
+
+    copy = tmp_path / "paper_ers"
+    shutil.copytree(run_dir, copy)
+    config = yaml.safe_load((run_dir / "config.yaml").read_text())
+    config["model"]["init_args"]["ers"] = None  # the paper's W = 30, 50 iterations
+    config["model"]["init_args"].pop("recognition_layers", None)
+    (copy / "config.yaml").write_text(yaml.safe_dump(config, sort_keys=False))
+    args = ["--ckpt", "last", "--draws", "2", "--rows", evaluate.FULL, "--no-progress"]
+    own = evaluate.main(["--run", str(run_dir), *args, "--out", str(tmp_path / "own.json")])
+    plain = evaluate.load_run(copy, "last", [])[0]
+    assert plain.ers_config.window == 30 and plain.ers_config.extensions is None  # what the copy alone would run
+    borrowed = evaluate.main(["--run", str(copy), *args, "--ers_from", str(run_dir), "--out", str(tmp_path / "b.json")])
+    assert borrowed[0]["settings"]["ers"] == own[0]["settings"]["ers"]
+    assert borrowed[0]["settings"]["recognition_layers"] == own[0]["settings"]["recognition_layers"]
+    assert own[0]["settings"]["recognition_layers"] == yaml.safe_load(RECOGNITION)
+    assert borrowed[0]["scores"] == own[0]["scores"]
+    with pytest.raises(SystemExit, match=r"--ers_from \S+nope.yaml: no such file"):
+        evaluate.main(["--run", str(copy), *args, "--ers_from", str(tmp_path / "nope.yaml")])
+
+
 def test_bad_arguments_are_refused(run_dir, tmp_path):
     with pytest.raises(SystemExit, match="draws"):
         evaluate.main(["--run", str(run_dir), "--ckpt", "last", "--draws", "9", "--out", str(tmp_path / "x.json")])

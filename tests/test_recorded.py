@@ -154,3 +154,25 @@ def test_written_sequences_round_trip_their_codec(tmp_path):
     vision, _, joints = smooth_sequences(2, 5, TINY_IMAGE)
     path = save_sequences(tmp_path / "x.npz", codec=codec, vision=vision, motor=codec.encode(joints))
     assert load_sequences(path).codec.kwargs == codec.kwargs
+
+
+def test_ers_draws_with_the_runs_ers_scores_as_trainer_test(recorded_run, tmp_path):
+    """scripts/ers_draws.py --ers run: the run's ERS (extensions, recognition layers) as trainer.test scores it."""
+    cli = recorded_run[0]
+    log_dir = Path(cli.trainer.logger.log_dir)
+    test, _ = authors_layout(tmp_path, n=1, length=10, seed=1)
+    ers = "{window: 3, iterations: 2, lr: 0.1, extensions: {motor: {layers: [PF, PM, PS], subspace: {PS: 2}}}}"
+    run = ["--config", str(log_dir / "config.yaml"), "--ckpt_path", str(log_dir / "checkpoints" / "last.ckpt")]
+    run += ["--model.init_args.ers", ers, "--trainer.logger", "false"]
+    tested = load_script("test").main([*run, "--data.init_args.test_path", str(test)])
+    draws = load_script("ers_draws")
+    own = draws.main(["--tests", str(test), "--ers", "run", *run])["per_file"][str(test)]
+    paper = draws.main(["--tests", str(test), "--window", "3", "--iterations", "2", *run])["per_file"][str(test)]
+    for condition in ("ers_vision", "ers_motor", "entrain_vision", "entrain_motor"):
+        for metric in ("vision_mse", "joint_rmse_deg"):
+            expected = float(tested[f"test/{condition}/{metric}"])
+            assert own[condition][metric] == pytest.approx(expected, rel=1e-5), (condition, metric)
+    assert own["ers_motor"]["vision_mse"] != pytest.approx(paper["ers_motor"]["vision_mse"], rel=1e-3)
+    assert own["ers_vision"]["vision_mse"] == pytest.approx(paper["ers_vision"]["vision_mse"], rel=1e-5)
+    with pytest.raises(SystemExit, match="--layers"):
+        draws.main(["--tests", str(test), "--ers", "run", "--layers", "{motor: [PF]}", *run])

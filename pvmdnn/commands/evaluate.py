@@ -3,6 +3,7 @@
     pvmdnn-evaluate --run RUN_DIR [--ckpt best|last|PATH] [--grid ablation|leave_one_out|iterations|convergence]
         [--split test|val] [--draws 1,2,3] [--out FILE.json]
     pvmdnn-evaluate --runs RUN_A RUN_B ... --out FILE.json [--split ...] [--draws ...]
+    pvmdnn-evaluate ... --ers_from CONFIG_OR_RUN     # every run under that config's ERS (compare trainings)
 
 ``RUN_DIR`` is a training's log folder (``runs/<name>/version_<k>``, holding ``config.yaml`` and
 ``checkpoints/``). Each row of the grid is an ERS setting; each (run, row, draw) is scored as
@@ -17,7 +18,9 @@ Grids (:data:`GRIDS`) are data: row name -> ERS overrides, applied to the run's 
 (``base: paper``); ``recognition_layers`` may be given too. ``ablation`` is made from the run's
 config: the paper's plain ERS, each extension of the run's ERS added to it alone, then all of the
 run's; ``leave_one_out`` the run's ERS without each of them. ``--runs`` compares trainings on the plain
-and the full rows. Further arguments go to the LightningCLI (e.g. ``--data.init_args.data_dir DIR``).
+and the full rows; ``--ers_from`` scores every run with another config's ERS settings (``ers`` and
+``recognition_layers``, e.g. ``configs/quick.yaml``), so that trainings are compared under one ERS.
+Further arguments go to the LightningCLI (e.g. ``--data.init_args.data_dir DIR``).
 """
 
 from __future__ import annotations
@@ -219,6 +222,26 @@ def load_run(run_dir: Path, ckpt: str, cli_args: list[str]):
     except (FileNotFoundError, ValueError) as e:
         raise SystemExit(f"--ckpt {path}: {e}") from e
     return cli.model.eval(), cli.datamodule, path
+
+
+def ers_arguments(source: Path) -> list[str]:
+    """LightningCLI arguments that give a run the ERS of ``source`` (a config YAML or a run folder): its
+    ``model.init_args.ers`` with every key said (the paper's where it has none) and its ``recognition_layers``."""
+    path = run_config(source) if source.is_dir() else source
+    if not path.is_file():
+        raise SystemExit(f"--ers_from {source}: no such file (expected a config YAML or a run folder)")
+    try:
+        cfg = yaml.safe_load(path.read_text()) or {}
+        init = (cfg.get("model") or {}).get("init_args") or {}
+        ers = ERSConfig() if init.get("ers") is None else ERSConfig.from_mapping(init["ers"])
+    except (yaml.YAMLError, AttributeError, TypeError, ValueError) as e:
+        raise SystemExit(f"--ers_from {path}: model.init_args.ers: {e}") from e
+    return [
+        "--model.init_args.ers",
+        json.dumps(_plain(dataclasses.asdict(ers))),
+        "--model.init_args.recognition_layers",
+        json.dumps(init.get(RECOGNITION)),
+    ]
 
 
 # ---------------------------------------------------------------------- scores
@@ -461,6 +484,12 @@ def parse(argv: list[str] | None) -> tuple[argparse.Namespace, list[str]]:
     p.add_argument("--draws", default=None, help="comma-separated draws (seeds) of the split (default: all)")
     p.add_argument("--out", type=Path, default=None, help="results file (.json; the table goes beside it as .md)")
     p.add_argument("--rows", nargs="+", default=None, help="score only these rows of the grid (default: all)")
+    p.add_argument(
+        "--ers_from",
+        type=Path,
+        default=None,
+        help="score with this config's (or run folder's) ERS and recognition layers, not each run's own",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p.parse_known_args(argv)
 
@@ -480,6 +509,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     else:
         runs, grid = [opts.run], opts.grid
         out = opts.out or opts.run / "evaluation" / f"{grid}_{opts.split}.json"
+    if opts.ers_from is not None:
+        rest = ers_arguments(opts.ers_from) + rest  # later arguments still win
     records = evaluate(
         runs, grid, opts.split, draws, out, opts.ckpt, rest, progress=not opts.no_progress, only=opts.rows
     )
