@@ -76,6 +76,10 @@ class PVMDNNModule(L.LightningModule):
             ``"mean"`` weighs E_P as ``motor_weight`` = H·W does under ``"sum"``; ERS always sums.
         lateral_timing: ``"paper"`` (the default: P_S^t reads V_S^t, V_S^t reads P_S^{t-1}) or ``"previous"``
             (both read the other slow layer at t-1, as the authors' release does); see :class:`~pvmdnn.network.PVMDNN`.
+        dynamics: ``"paper"`` (Eq. (1)-(4), the default) or ``"release"`` (what the authors' TensorFlow release
+            computes, :mod:`pvmdnn.dynamics`: u passed between layers, the swapped initial tuple, 1.7159 tanh(2u/3)
+            at V_O; implies ``lateral_timing: previous``, needs ``impl: reference``). Networks imported from the
+            release (``pvmdnn-import-tf``) run with it.
     """
 
     def __init__(
@@ -108,6 +112,7 @@ class PVMDNNModule(L.LightningModule):
         loss_reduction: str = "sum",
         lateral_timing: str = "paper",
         vision_bias_from_data: bool = False,
+        dynamics: str = "paper",
     ) -> None:
         super().__init__()
         if loss_reduction not in LOSS_REDUCTIONS:
@@ -124,8 +129,12 @@ class PVMDNNModule(L.LightningModule):
             visual = VisualPathwayConfig(**visual)
         if isinstance(proprio, dict):
             proprio = ProprioceptivePathwayConfig(**proprio)
+        if dynamics not in PVMDNN.DYNAMICS:
+            raise ValueError(f"model.dynamics must be one of {list(PVMDNN.DYNAMICS)}, got {dynamics!r}")
+        if dynamics != "paper" and impl == "fast":
+            raise ValueError(f"model.dynamics {dynamics!r} runs on model.impl 'reference' only, got impl 'fast'")
         sizes = (image_size, num_joints, softmax_units, num_sequences)
-        self.network = PVMDNN(*sizes, visual, proprio, impl, lateral_timing)
+        self.network = PVMDNN(*sizes, visual, proprio, impl, lateral_timing, dynamics)
         codec = dict(codec or {})
         codec.setdefault("units", softmax_units)
         self.codec = SoftmaxCodec(**codec)

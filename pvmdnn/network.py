@@ -37,6 +37,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from pvmdnn.config import ProprioceptivePathwayConfig, VisualPathwayConfig
+from pvmdnn.dynamics import DYNAMICS, Dynamics, context_activation, dynamics_named
 from pvmdnn.fast import fast_rollout
 from pvmdnn.states import (  # noqa: F401  (re-exported: the names users import from pvmdnn.network)
     FAST_LAYERS,
@@ -49,11 +50,6 @@ from pvmdnn.states import (  # noqa: F401  (re-exported: the names users import 
     Rollout,
     State,
 )
-
-
-def context_activation(u: Tensor) -> Tensor:
-    """LeCun's recommended tanh, Eq. (2)/(4): v = 1.7159 tanh(2u/3)."""
-    return 1.7159 * torch.tanh(u * (2.0 / 3.0))
 
 
 def _leak(u: Tensor, drive: Tensor, tau: float) -> Tensor:
@@ -127,7 +123,13 @@ class VisualPathway(nn.Module):
         return F.conv2d(F.pad(v, self.rec_pad), k)
 
     def step(
-        self, u: dict[str, Tensor], v: dict[str, Tensor], vision_in: Tensor, lateral: Tensor
+        self,
+        u: dict[str, Tensor],
+        v: dict[str, Tensor],
+        vision_in: Tensor,
+        lateral: Tensor,
+        passed: dict[str, Tensor] | None = None,
+        output_activation=torch.tanh,
     ) -> tuple[dict[str, Tensor], dict[str, Tensor], Tensor]:
         """One step of Eq. (1)-(2), one op per term.
 
@@ -136,27 +138,30 @@ class VisualPathway(nn.Module):
             v: Activations at t-1.
             vision_in: V^t, (B, H, W).
             lateral: Σ_{k∈P_S} k_ik * y_k^{t-1}, already mapped onto V_S, (B, C_S, H_S, W_S).
+            passed: What the layers pass to each other (:meth:`Dynamics.passed`); default ``v``, Eq. (1).
+            output_activation: V_O's activation (Eq. (2): tanh).
 
         Returns:
             (u^t, v^t, V_O^t) with V_O^t of shape (B, H, W).
         """
         s0, s1, s2 = self.strides
         op = self.output_padding
+        p = v if passed is None else passed
         x = vision_in.unsqueeze(1)  # (B, 1, H, W)
         bias = {"VF": self.b_f, "VM": self.b_m, "VS": self.b_s}
         drive = {
             "VF": self.recurrent(v["VF"], self.k_rec_f)
-            + F.conv_transpose2d(v["VM"], self.k_mf, stride=s1, output_padding=op["mf"])
+            + F.conv_transpose2d(p["VM"], self.k_mf, stride=s1, output_padding=op["mf"])
             + F.conv2d(x, self.k_in, stride=s0),
             "VM": self.recurrent(v["VM"], self.k_rec_m)
-            + F.conv2d(v["VF"], self.k_fm, stride=s1)
-            + F.conv_transpose2d(v["VS"], self.k_sm, stride=s2, output_padding=op["sm"]),
-            "VS": self.recurrent(v["VS"], self.k_rec_s) + F.conv2d(v["VM"], self.k_ms, stride=s2) + lateral,
+            + F.conv2d(p["VF"], self.k_fm, stride=s1)
+            + F.conv_transpose2d(p["VS"], self.k_sm, stride=s2, output_padding=op["sm"]),
+            "VS": self.recurrent(v["VS"], self.k_rec_s) + F.conv2d(p["VM"], self.k_ms, stride=s2) + lateral,
         }
         u_new = {k: _leak(u[k], drive[k] + bias[k].view(1, -1, 1, 1), self.tau[k]) for k in VISUAL_LAYERS}
         v_new = {k: context_activation(x) for k, x in u_new.items()}
         u_out = F.conv_transpose2d(v_new["VF"], self.k_out, stride=s0, output_padding=op["out"]) + self.b_out
-        return u_new, v_new, torch.tanh(u_out).squeeze(1)  # (B, H, W)
+        return u_new, v_new, output_activation(u_out).squeeze(1)  # (B, H, W)
 
 
 class ProprioceptivePathway(nn.Module):
@@ -196,7 +201,12 @@ class ProprioceptivePathway(nn.Module):
         return (self.units[layer],)
 
     def step(
-        self, u: dict[str, Tensor], y: dict[str, Tensor], motor_in: Tensor, lateral: Tensor
+        self,
+        u: dict[str, Tensor],
+        y: dict[str, Tensor],
+        motor_in: Tensor,
+        lateral: Tensor,
+        passed: dict[str, Tensor] | None = None,
     ) -> tuple[dict[str, Tensor], dict[str, Tensor], Tensor]:
         """One step of Eq. (3)-(4), one op per term.
 
@@ -205,15 +215,17 @@ class ProprioceptivePathway(nn.Module):
             y: Activations at t-1.
             motor_in: P^t, (B, D, S) softmax codes.
             lateral: Σ_{k∈V_S} k_ik * v_k^t mapped onto P_S, (B, N_S).
+            passed: What the layers pass to each other (:meth:`Dynamics.passed`); default ``y``, Eq. (3).
 
         Returns:
             (u^t, y^t, log P_O^t) with log P_O^t of shape (B, D, S).
         """
         p = motor_in.flatten(1)  # (B, D*S)
+        q = y if passed is None else passed
         drive = {
-            "PF": y["PF"] @ self.w_ff.T + y["PM"] @ self.w_mf.T + p @ self.w_in.T + self.b_f,
-            "PM": y["PM"] @ self.w_mm.T + y["PF"] @ self.w_fm.T + y["PS"] @ self.w_sm.T + self.b_m,
-            "PS": y["PS"] @ self.w_ss.T + y["PM"] @ self.w_ms.T + lateral + self.b_s,
+            "PF": y["PF"] @ self.w_ff.T + q["PM"] @ self.w_mf.T + p @ self.w_in.T + self.b_f,
+            "PM": y["PM"] @ self.w_mm.T + q["PF"] @ self.w_fm.T + q["PS"] @ self.w_sm.T + self.b_m,
+            "PS": y["PS"] @ self.w_ss.T + q["PM"] @ self.w_ms.T + lateral + self.b_s,
         }
         u_new = {k: _leak(u[k], drive[k], self.tau[k]) for k in PROPRIO_LAYERS}
         y_new = {k: context_activation(x) for k, x in u_new.items()}
@@ -236,10 +248,14 @@ class PVMDNN(nn.Module):
             op per term, :meth:`step`) or ``"fast"`` (:mod:`pvmdnn.fast`, same weights).
         lateral_timing: ``"paper"`` (Eq. (1), (3): V_S^t reads y_{P_S}^{t-1}, P_S^t reads v_{V_S}^t) or
             ``"previous"`` (both read the other slow layer at t-1, the authors' release).
+        dynamics: ``"paper"`` (Eq. (1)-(4)) or ``"release"`` (what the authors' TensorFlow release
+            computes: :mod:`pvmdnn.dynamics`; it implies ``lateral_timing="previous"`` and runs on
+            ``impl="reference"`` only).
     """
 
     IMPLS = ("reference", "fast")
     LATERAL_TIMINGS = ("paper", "previous")
+    DYNAMICS = tuple(DYNAMICS)
 
     def __init__(
         self,
@@ -251,14 +267,17 @@ class PVMDNN(nn.Module):
         proprio: ProprioceptivePathwayConfig | None = None,
         impl: str = "fast",
         lateral_timing: str = "paper",
+        dynamics: str = "paper",
     ) -> None:
         super().__init__()
         if impl not in self.IMPLS:
             raise ValueError(f"impl must be one of {self.IMPLS}, got {impl!r}")
         if lateral_timing not in self.LATERAL_TIMINGS:
             raise ValueError(f"lateral_timing must be one of {self.LATERAL_TIMINGS}, got {lateral_timing!r}")
+        self.dynamics: Dynamics = dynamics_named(dynamics)
         self.impl = impl
-        self.lateral_timing = lateral_timing
+        self.lateral_timing = "previous" if self.dynamics.lateral_previous else lateral_timing
+        self._check_impl()
         if num_sequences < 1:
             raise ValueError(f"num_sequences must be >= 1, got {num_sequences}")
         self.visual = VisualPathway(image_size, visual or VisualPathwayConfig())
@@ -273,6 +292,17 @@ class PVMDNN(nn.Module):
         self.initial_states = nn.ParameterDict(
             {k: nn.Parameter(torch.zeros(num_sequences, *self.layer_shape(k))) for k in LAYERS}
         )
+
+    def _check_impl(self) -> None:
+        if self.impl == "fast" and self.dynamics.name != "paper":
+            raise ValueError(
+                f"dynamics {self.dynamics.name!r} runs on impl 'reference' only (the fast path hand-writes the "
+                "paper's dynamics): set model.init_args.impl: reference"
+            )
+
+    def initial_state(self, u0: dict[str, Tensor]) -> State:
+        """The State a rollout starts from, given initial internal states u^0 (:meth:`Dynamics.initial_state`)."""
+        return self.dynamics.initial_state(u0)
 
     # ------------------------------------------------------------------ sizes and states
     @property
@@ -332,13 +362,17 @@ class PVMDNN(nn.Module):
         Returns:
             (state^t, V_O^t (B, H, W), log P_O^t (B, D, S)).
         """
-        c_s, h_s, w_s = self.visual.layer_shape("VS")
-        y_ps = state.v["PS"]  # (B, N_S) at t-1
+        dyn = self.dynamics
+        passed = dyn.passed(state)  # v (the paper) or u (the release) of every layer at t-1
+        y_ps = passed["PS"]  # (B, N_S) at t-1
         lat_v = F.conv_transpose2d(y_ps.view(-1, y_ps.shape[1], 1, 1), self.k_p2v)  # (B, C_S, H_S, W_S)
-        u_v, v_v, vision_out = self.visual.step(state.u, state.v, vision_in, lat_v)
-        v_s = state.v["VS"] if self.lateral_timing == "previous" else v_v["VS"]  # V_S at t-1 or t
+        u_v, v_v, vision_out = self.visual.step(state.u, state.v, vision_in, lat_v, passed, dyn.vision_activation)
+        if self.lateral_timing == "previous":
+            v_s = passed["VS"]  # V_S at t-1
+        else:
+            v_s = dyn.passed(State(u_v, v_v))["VS"]  # V_S at t
         lat_p = F.conv2d(v_s, self.k_v2p).flatten(1)  # (B, N_S)
-        u_p, y_p, motor_log = self.proprio.step(state.u, state.v, motor_in, lat_p)
+        u_p, y_p, motor_log = self.proprio.step(state.u, state.v, motor_in, lat_p, passed)
         return State({**u_v, **u_p}, {**v_v, **y_p}), vision_out, motor_log
 
     def rollout(
@@ -364,7 +398,7 @@ class PVMDNN(nn.Module):
 
         Args:
             initial: A :class:`State`, or internal states u^0 (layer -> (B, *shape)), whose
-                activations are then tanh(u^0).
+                activations are then tanh(u^0) (:meth:`initial_state`).
             steps: Number of steps T.
             mode: One of :data:`MODES`.
             vision: External frames (B, T_ext, H, W); closed loop uses only ``[:, 0]``.
@@ -391,7 +425,8 @@ class PVMDNN(nn.Module):
                 extra = f" with teacher_forcing {beta}" if beta > 0 and not ext else ""
                 raise ValueError(f"mode {mode!r}{extra} needs {need} external {name} steps, got {x.shape[1]}")
         record = LAYERS if record == "all" else tuple(record)
-        state = initial if isinstance(initial, State) else State.from_internal(initial)
+        state = initial if isinstance(initial, State) else self.initial_state(initial)
+        self._check_impl()
         if self.impl == "fast":
             return fast_rollout(self, state, steps, vision_ext, motor_ext, vision, motor, record, beta)
         v_in, m_in = vision[:, 0], motor[:, 0]

@@ -235,7 +235,7 @@ class OnlineEntrainment(_Stream):
         net = self.network
         began = time.perf_counter()
         if self._state is None:
-            self._state = State.from_internal(net.neutral_initial_internal(self.batch_size))
+            self._state = net.initial_state(net.neutral_initial_internal(self.batch_size))
         elif self.modality == "vision":
             m = self._last[1]  # closed loop: the network's own prediction of this frame
         else:

@@ -27,8 +27,8 @@ optimised as well.
 
 Design choices (documented deviations / specifics):
 
-* Activations of the window start: at the sequence start (s = 0), v = tanh(U_0) as for the
-  learned initial states (:meth:`pvmdnn.network.State.from_internal`). For s > 0 the window
+* Activations of the window start: at the sequence start (s = 0), as for the learned initial
+  states (:meth:`pvmdnn.network.PVMDNN.initial_state`: v = tanh(U_0) under the paper's dynamics). For s > 0 the window
   starts at a state *inside* a trajectory, whose activations are the context activations
   v = 1.7159 tanh(2u/3); with ``window_start_activation="context"`` (default) they are derived
   that way, so a warm-started window reproduces the trajectory it came from exactly. Set
@@ -416,7 +416,9 @@ class ErrorRegression:
 
     def _window_state(self, u: dict[str, Tensor], start: int) -> State:
         """The window's initial State from U_s (see the module docstring for the activations)."""
-        if start == 0 or self.config.window_start_activation == "tanh":
+        if start == 0:
+            return self.network.initial_state(u)
+        if self.config.window_start_activation == "tanh":
             return State.from_internal(u)
         return State(dict(u), {k: context_activation(x) for k, x in u.items()})
 
