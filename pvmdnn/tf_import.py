@@ -46,7 +46,6 @@ class ReleaseImportError(ValueError):
     """settings.ini, the checkpoint and the training file disagree, or one of them lacks what is needed."""
 
 
-
 @dataclass
 class ReleaseSettings:
     """What the release's ``settings.ini`` says, in this project's terms.

@@ -1,4 +1,4 @@
-"""The entry points pvmdnn-evaluate, pvmdnn-imitate and pvmdnn-benchmark: the same programs as their
+"""The entry points pvmdnn-evaluate, pvmdnn-imitate, pvmdnn-benchmark and pvmdnn-import-tf: the same programs as their
 scripts/*.py, with a usage text and one-line errors (run in-process, not through an installed executable)."""
 
 from __future__ import annotations
@@ -10,7 +10,11 @@ import sys
 import pytest
 from conftest import ROOT, load_script
 
-COMMANDS = ("evaluate", "imitate", "benchmark")
+COMMANDS = ("evaluate", "imitate", "benchmark", "import_tf")
+
+
+def entry_name(module: str) -> str:
+    return "pvmdnn-" + module.replace("_", "-")
 
 
 def console_scripts() -> dict[str, str]:
@@ -23,7 +27,7 @@ def console_scripts() -> dict[str, str]:
 @pytest.mark.parametrize("name", COMMANDS)
 def test_the_script_and_the_entry_point_run_the_same_function(name):
     module = importlib.import_module(f"pvmdnn.commands.{name}")
-    assert console_scripts()[f"pvmdnn-{name}"] == f"pvmdnn.commands.{name}:run"
+    assert console_scripts()[entry_name(name)] == f"pvmdnn.commands.{name}:run"
     shim = load_script(name)
     assert shim.main is module.main and shim.run is module.run
     code = [s for s in (ROOT / "scripts" / f"{name}.py").read_text().split('"""')[-1].splitlines() if s.strip()]
@@ -32,12 +36,12 @@ def test_the_script_and_the_entry_point_run_the_same_function(name):
 
 @pytest.mark.parametrize("name", COMMANDS)
 def test_help_of_the_entry_point(name, monkeypatch, capsys):
-    monkeypatch.setattr(sys, "argv", [f"pvmdnn-{name}", "--help"])
+    monkeypatch.setattr(sys, "argv", [entry_name(name), "--help"])
     with pytest.raises(SystemExit) as exit_info:
         importlib.import_module(f"pvmdnn.commands.{name}").run()
     out = capsys.readouterr().out
     assert exit_info.value.code == 0
-    assert out.startswith(f"usage: pvmdnn-{name} ") and "--traceback" in out  # the epilog of pvmdnn.cli
+    assert out.startswith(f"usage: {entry_name(name)} ") and "--traceback" in out  # the epilog of pvmdnn.cli
 
 
 @pytest.mark.parametrize(
@@ -46,10 +50,15 @@ def test_help_of_the_entry_point(name, monkeypatch, capsys):
         ("evaluate", [], "error: one of the arguments --run --runs is required (see --help)"),
         ("imitate", ["--ckpt_path", "best"], "error: the following arguments are required: --config (see --help)"),
         ("benchmark", ["--threads", "x"], "error: argument --threads: invalid int value: 'x' (see --help)"),
+        (
+            "import_tf",
+            ["ckpt"],
+            "error: the following arguments are required: --settings, --train_path, --out (see --help)",
+        ),
     ],
 )
 def test_a_bad_argument_is_one_line(name, args, expected, monkeypatch, capsys):
-    monkeypatch.setattr(sys, "argv", [f"pvmdnn-{name}", *args])
+    monkeypatch.setattr(sys, "argv", [entry_name(name), *args])
     with pytest.raises(SystemExit) as exit_info:
         importlib.import_module(f"pvmdnn.commands.{name}").run()
     err = capsys.readouterr().err

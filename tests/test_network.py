@@ -45,22 +45,27 @@ def act(u):
     return 1.7159 * np.tanh(2.0 / 3.0 * u)
 
 
-def numpy_step(net: PVMDNN, u: dict, v: dict, vision_in: np.ndarray, motor_in: np.ndarray):
-    """Eq. (1)-(4) for one sequence, written term by term from the paper."""
+def numpy_step(net: PVMDNN, u: dict, v: dict, vision_in: np.ndarray, motor_in: np.ndarray, release: dict | None = None):
+    """Eq. (1)-(4) for one sequence, written term by term from the paper.
+
+    ``release`` (the authors' release, read from its ``pvmdnn_model.py``): the layers pass that (their u at
+    t-1) to each other instead of v, P_S reads V_S at t-1, and V_O = 1.7159 tanh(2u_O/3).
+    """
     P = {n: p.detach().cpu().double().numpy() for n, p in net.named_parameters()}
+    q = v if release is None else release  # what the layers pass to each other
     vis, pro = net.visual, net.proprio
     s0, s1, s2 = vis.strides
     tf, tm, ts = (vis.tau[k] for k in ("VF", "VM", "VS"))
     sizes = vis.map_sizes
     # V_S: recurrent V_S(t-1), bottom-up V_M(t-1), lateral P_S(t-1), bias.
-    lat_v = np.tensordot(v["PS"], P["k_p2v"], axes=(0, 0))
-    d_s = conv_same(v["VS"], P["visual.k_rec_s"]) + conv_valid(v["VM"], P["visual.k_ms"], s2) + lat_v
+    lat_v = np.tensordot(q["PS"], P["k_p2v"], axes=(0, 0))
+    d_s = conv_same(v["VS"], P["visual.k_rec_s"]) + conv_valid(q["VM"], P["visual.k_ms"], s2) + lat_v
     d_s += P["visual.b_s"][:, None, None]
     # V_M: recurrent, bottom-up V_F(t-1), top-down V_S(t-1).
-    d_m = conv_same(v["VM"], P["visual.k_rec_m"]) + conv_valid(v["VF"], P["visual.k_fm"], s1)
-    d_m += conv_transposed(v["VS"], P["visual.k_sm"], s2, sizes["VM"]) + P["visual.b_m"][:, None, None]
+    d_m = conv_same(v["VM"], P["visual.k_rec_m"]) + conv_valid(q["VF"], P["visual.k_fm"], s1)
+    d_m += conv_transposed(q["VS"], P["visual.k_sm"], s2, sizes["VM"]) + P["visual.b_m"][:, None, None]
     # V_F: recurrent, top-down V_M(t-1), input V^t.
-    d_f = conv_same(v["VF"], P["visual.k_rec_f"]) + conv_transposed(v["VM"], P["visual.k_mf"], s1, sizes["VF"])
+    d_f = conv_same(v["VF"], P["visual.k_rec_f"]) + conv_transposed(q["VM"], P["visual.k_mf"], s1, sizes["VF"])
     d_f += conv_valid(vision_in[None], P["visual.k_in"], s0) + P["visual.b_f"][:, None, None]
     un = {
         "VF": (1 - 1 / tf) * u["VF"] + d_f / tf,
@@ -68,13 +73,14 @@ def numpy_step(net: PVMDNN, u: dict, v: dict, vision_in: np.ndarray, motor_in: n
         "VS": (1 - 1 / ts) * u["VS"] + d_s / ts,
     }
     vn = {k: act(x) for k, x in un.items()}
-    v_out = np.tanh(conv_transposed(vn["VF"], P["visual.k_out"], s0, sizes["VI"])[0] + P["visual.b_out"][0])
-    # Proprioception: P_S reads V_S at time t.
-    lat_p = np.tensordot(P["k_v2p"], vn["VS"], axes=([1, 2, 3], [0, 1, 2]))
+    out_act = np.tanh if release is None else act
+    v_out = out_act(conv_transposed(vn["VF"], P["visual.k_out"], s0, sizes["VI"])[0] + P["visual.b_out"][0])
+    # Proprioception: P_S reads V_S at time t (the release: V_S passed at t-1).
+    lat_p = np.tensordot(P["k_v2p"], vn["VS"] if release is None else q["VS"], axes=([1, 2, 3], [0, 1, 2]))
     pf, pm, ps = (pro.tau[k] for k in ("PF", "PM", "PS"))
-    d_pf = P["proprio.w_ff"] @ v["PF"] + P["proprio.w_mf"] @ v["PM"] + P["proprio.w_in"] @ motor_in.ravel()
-    d_pm = P["proprio.w_mm"] @ v["PM"] + P["proprio.w_fm"] @ v["PF"] + P["proprio.w_sm"] @ v["PS"]
-    d_ps = P["proprio.w_ss"] @ v["PS"] + P["proprio.w_ms"] @ v["PM"] + lat_p
+    d_pf = P["proprio.w_ff"] @ v["PF"] + P["proprio.w_mf"] @ q["PM"] + P["proprio.w_in"] @ motor_in.ravel()
+    d_pm = P["proprio.w_mm"] @ v["PM"] + P["proprio.w_fm"] @ q["PF"] + P["proprio.w_sm"] @ q["PS"]
+    d_ps = P["proprio.w_ss"] @ v["PS"] + P["proprio.w_ms"] @ q["PM"] + lat_p
     un["PF"] = (1 - 1 / pf) * u["PF"] + (d_pf + P["proprio.b_f"]) / pf
     un["PM"] = (1 - 1 / pm) * u["PM"] + (d_pm + P["proprio.b_m"]) / pm
     un["PS"] = (1 - 1 / ps) * u["PS"] + (d_ps + P["proprio.b_s"]) / ps

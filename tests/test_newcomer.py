@@ -71,7 +71,7 @@ def test_console_entry_points_name_importable_callables():
     entry = dict(tuple(part.strip() for part in line.split("=")) for line in lines)
     assert set(entry) == {
         *("pvmdnn-fit", "pvmdnn-test", "pvmdnn-ers", "pvmdnn-simulate", "pvmdnn-report"),
-        *("pvmdnn-evaluate", "pvmdnn-imitate", "pvmdnn-benchmark"),
+        *("pvmdnn-evaluate", "pvmdnn-imitate", "pvmdnn-benchmark", "pvmdnn-import-tf"),
     }
     for target in entry.values():
         module, _, attr = target.partition(":")

@@ -1,4 +1,6 @@
-"""Import the authors' TensorFlow network: ``pvmdnn-import-tf PREFIX --settings settings.ini --train_path TRAIN.npz --out DIR``.
+"""Import the authors' TensorFlow network into a run folder every command takes.
+
+``pvmdnn-import-tf PREFIX --settings settings.ini --train_path TRAIN.npz --out DIR``
 
 Reads a checkpoint written by the authors' TensorFlow 1 release (``PREFIX.index`` and ``PREFIX.data-*``; no
 TensorFlow needed) and its ``settings.ini``, maps every tensor onto this project's network
@@ -121,8 +123,8 @@ def import_release(prefix: str, settings_path: str, train_path: str, out: str, b
     config = run_config(base, settings, train, codec_width)
     init = config["model"]["init_args"]
     keys = ("impl", "dynamics", "lateral_timing", "loss_reduction", "ers")
-    module = PVMDNNModule.from_datamodule(
-        dm, visual=settings.visual, proprio=settings.proprio, **{k: init[k] for k in keys}
+    module = PVMDNNModule.from_datamodule(  # plain dicts, as the config says: the checkpoint holds no class
+        dm, visual=init["visual"], proprio=init["proprio"], **{k: init[k] for k in keys}
     )
     missing, extra = module.network.load_state_dict(state, strict=False)
     if missing or extra:
@@ -143,6 +145,7 @@ def import_release(prefix: str, settings_path: str, train_path: str, out: str, b
         save_checkpoint(module, dm, tmp / CHECKPOINT)
         (tmp / "config.yaml").write_text(yaml.safe_dump(config, sort_keys=False))
         (tmp / "import.json").write_text(json.dumps(report, indent=1) + "\n")
+        tmp.chmod(0o755)
         tmp.rename(out_dir)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
