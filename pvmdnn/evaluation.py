@@ -131,6 +131,24 @@ def joint_rmse_deg(codec: SoftmaxCodec, predicted_motor: Tensor, target_deg: Ten
     return float((angles - target_deg).pow(2).mean().sqrt())
 
 
+def cross_modal_ratios(scores: dict[str, dict[str, float]]) -> dict[str, float]:
+    """The paper's point in two numbers: ERS's error on the modality it never sees over entrainment's.
+
+    ``vision_to_joints``: joints recalled by ERS on vision over visual entrainment's joint RMSE;
+    ``joints_to_frames``: frames imagined by ERS on the joints over proprioceptive entrainment's frame MSE.
+    Below 1, ERS recalls the unobserved modality better than entrainment. ``nan`` where a condition is missing.
+    """
+
+    def ratio(ers: str, entrain: str, metric: str) -> float:
+        a, b = scores.get(ers, {}).get(metric, math.nan), scores.get(entrain, {}).get(metric, math.nan)
+        return a / b if b > 0 else math.nan
+
+    return {
+        "vision_to_joints": ratio("ers_vision", "entrain_vision", "joint_rmse_deg"),
+        "joints_to_frames": ratio("ers_motor", "entrain_motor", "vision_mse"),
+    }
+
+
 def generation_scores(
     network: PVMDNN,
     codec: SoftmaxCodec,

@@ -72,3 +72,27 @@ def test_a_missing_checkpoint_is_one_line_naming_the_flag_and_the_folder(tmp_pat
         importlib.import_module("pvmdnn.commands.evaluate").run()
     err = capsys.readouterr().err.strip().splitlines()
     assert exit_info.value.code == 2 and err == [f"error: --ckpt best: no best*.ckpt in {tmp_path / 'checkpoints'}"]
+
+
+def test_the_test_table_ends_with_the_cross_modal_ratios_and_what_they_mean():
+    from pvmdnn.commands.test import format_table
+
+    metrics = {
+        "test/ers_vision/vision_mse": 0.02,
+        "test/ers_vision/joint_rmse_deg": 15.0,
+        "test/entrain_vision/joint_rmse_deg": 20.0,
+        "test/entrain_vision/vision_mse": 0.03,
+        "test/ers_motor/vision_mse": 0.09,
+        "test/ers_motor/joint_rmse_deg": 7.0,
+        "test/entrain_motor/vision_mse": 0.06,
+        "test/entrain_motor/joint_rmse_deg": 9.0,
+        "test/primitive_mean/vision_mse": 0.035,
+        "test/primitive_mean/joint_rmse_deg": 27.0,
+    }
+    lines = format_table(metrics).splitlines()
+    assert lines[-3].startswith("joints recalled from vision: ratio 0.75 (") and lines[-3].endswith("here better)")
+    assert lines[-2].startswith("frames recalled from the joints: ratio 1.50 (") and "no better" in lines[-2]
+    assert lines[-1].startswith("primitive_mean, replay: yardsticks")
+    assert any(line.startswith("primitive_mean") and "27.0000" in line for line in lines[:-3])
+    only_vision = {k: v for k, v in metrics.items() if "motor" not in k and "primitive" not in k}
+    assert "frames recalled" not in format_table(only_vision)

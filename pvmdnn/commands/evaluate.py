@@ -45,7 +45,7 @@ from pvmdnn.checkpointing import load_weights, weights_digest
 from pvmdnn.cli import PVMDNNCLI, ArgumentParser, find_checkpoint, run_script, upgrade_run_config
 from pvmdnn.ers import MODALITIES, ERSConfig
 from pvmdnn.ers.config import CONDITION_KEYS, PAPER_KEYS, SHARED_KEYS
-from pvmdnn.evaluation import CONDITIONS
+from pvmdnn.evaluation import CONDITIONS, cross_modal_ratios
 from pvmdnn.network import SLOW_LAYERS
 
 PLAIN = "paper ERS"
@@ -245,18 +245,6 @@ def ers_arguments(source: Path) -> list[str]:
 
 
 # ---------------------------------------------------------------------- scores
-def ratios(scores: dict[str, dict[str, float]]) -> dict[str, float]:
-    """The cross-modal ratios to entrainment: joints recalled from vision, frames recalled from the joints."""
-
-    def ratio(a: float, b: float) -> float:
-        return a / b if b > 0 else math.nan
-
-    return {
-        "vision_to_joints": ratio(scores["ers_vision"]["joint_rmse_deg"], scores["entrain_vision"]["joint_rmse_deg"]),
-        "joints_to_frames": ratio(scores["ers_motor"]["vision_mse"], scores["entrain_motor"]["vision_mse"]),
-    }
-
-
 def _plain(obj: Any) -> Any:
     return json.loads(json.dumps(obj, default=str))
 
@@ -377,7 +365,7 @@ def evaluate(
                 "sequences": int(batch["vision"].shape[0]),
                 "settings": settings,
                 "scores": scores,
-                "ratios": ratios(scores),
+                "ratios": cross_modal_ratios(scores),
                 "seconds": seconds,
                 "finished": time.time(),
                 "chance": {"recognition": 1 / len(gestures), "gesture_type": 1 / len(set(gestures))},

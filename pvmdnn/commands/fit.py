@@ -19,7 +19,11 @@ def main(args: list[str] | None = None) -> PVMDNNCLI:
     cli.trainer.fit(cli.model, datamodule=cli.datamodule, ckpt_path=cli.config.get("ckpt_path"))
     if test_after and cli.datamodule.test_path is not None:
         best = cli.trainer.checkpoint_callback.best_model_path if cli.trainer.checkpoint_callback else ""
-        cli.trainer.test(cli.model, datamodule=cli.datamodule, ckpt_path=best or None)  # the first ModelCheckpoint
+        results = cli.trainer.test(cli.model, datamodule=cli.datamodule, ckpt_path=best or None, verbose=False)
+        if cli.trainer.is_global_zero and results:
+            from pvmdnn.commands.test import format_table
+
+            print(format_table(results[0], getattr(cli.model, "nan_reasons", {})))
     return cli
 
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 
 from pvmdnn.cli import PVMDNNCLI, run_script
-from pvmdnn.evaluation import ERS_METRICS, METRICS
+from pvmdnn.evaluation import ERS_METRICS, METRICS, cross_modal_ratios
 
 
 def format_table(metrics: dict[str, float], notes: dict[str, str] | None = None) -> str:
@@ -35,7 +35,33 @@ def format_table(metrics: dict[str, float], notes: dict[str, str] | None = None)
     for metric in METRICS:
         if any(math.isnan(v[metric]) for v in rows.values() if metric in v):
             lines.append(f"{metric} is nan: {(notes or {}).get(metric, 'not computed for these conditions')}")
+    lines += ratio_lines(rows)
     return "\n".join(lines)
+
+
+def ratio_lines(rows: dict[str, dict[str, float]]) -> list[str]:
+    """The cross-modal ratios under the table, each with what it means; nothing where a condition is missing."""
+    r = cross_modal_ratios(rows)
+    said = {
+        "vision_to_joints": ("joints recalled from vision", "ERS on vision", "visual entrainment", "joint RMSE"),
+        "joints_to_frames": (
+            "frames recalled from the joints",
+            "ERS on the joints",
+            "proprioceptive entrainment",
+            "frame MSE",
+        ),
+    }
+    out = []
+    for key, (what, ers, entrain, metric) in said.items():
+        if not math.isnan(r[key]):
+            verdict = "better" if r[key] < 1 else "no better"
+            out.append(
+                f"{what}: ratio {r[key]:.2f} ({ers}'s {metric} over {entrain}'s; below 1 the unobserved modality is "
+                f"recalled better than by entrainment: here {verdict})"
+            )
+    if out and "primitive_mean" in rows:
+        out.append("primitive_mean, replay: yardsticks told the true primitive of every step (its mean; its recording)")
+    return out
 
 
 def main(args: list[str] | None = None) -> dict[str, float]:
