@@ -25,7 +25,8 @@ AUTHORS = Path(os.environ.get("PVMDNN_AUTHORS_DIR", ROOT.parent / "shared" / "da
 TRAIN = Path(os.environ.get("PVMDNN_AUTHORS_TRAIN", AUTHORS.parent / "icubOnScreen_4864_minMax1_2.npz"))
 PREFIX = AUTHORS / "netInform.ckpt_epoch_100000"
 SETTINGS = AUTHORS / "settings.ini"
-NEEDED = [Path(f"{PREFIX}.index"), Path(f"{PREFIX}.data-00000-of-00001"), SETTINGS, TRAIN]
+ER4 = AUTHORS / "icubOnScreen_4864_minMax1_er_4.npz"  # the release's ERS example
+NEEDED = [Path(f"{PREFIX}.index"), Path(f"{PREFIX}.data-00000-of-00001"), SETTINGS, TRAIN, ER4]
 MISSING = [str(p) for p in NEEDED if not p.is_file()]
 pytestmark = pytest.mark.skipif(bool(MISSING), reason=f"the authors' files are absent: {MISSING}")
 
@@ -41,6 +42,8 @@ def import_args(out: Path, prefix: Path = PREFIX, settings: Path = SETTINGS) -> 
         str(out),
         "--base_config",
         str(ROOT / "configs" / "recorded.yaml"),
+        "--test_path",
+        str(ER4),
     ]
 
 
@@ -65,6 +68,7 @@ def test_the_run_folder_holds_a_config_a_checkpoint_and_the_report(imported):
     assert (init["impl"], init["dynamics"], init["loss_reduction"]) == ("reference", "release", "mean")
     assert init["visual"]["channels"] == [4, 8, 12] and init["proprio"]["tau"] == [2.0, 4.0, 8.0]
     assert config["data"]["init_args"]["train_path"] == str(TRAIN.resolve())
+    assert config["data"]["init_args"]["test_path"] == str(ER4.resolve())
     assert (imported / "checkpoints" / "best.ckpt").is_file()
     report = yaml.safe_load((imported / "import.json").read_text())
     assert len(report["mapped"]) == 30
@@ -125,8 +129,6 @@ def test_scoring_commands_take_the_run_folder(imported, capsys):
             str(imported / "config.yaml"),
             "--ckpt_path",
             "best",
-            "--data.init_args.test_path",
-            str(AUTHORS / "icubOnScreen_4864_minMax1_er_4.npz"),
             "--model.init_args.ers",
             ers,
             "--model.init_args.test_steps",
@@ -136,6 +138,17 @@ def test_scoring_commands_take_the_run_folder(imported, capsys):
     for condition in ("ers_vision", "ers_motor", "entrain_vision", "entrain_motor"):
         assert torch.isfinite(torch.tensor(metrics[f"test/{condition}/vision_mse"])), condition
     assert "ers_vision" in capsys.readouterr().out
+
+
+def test_report_and_ers_take_the_run_folder(imported, tmp_path):
+    from pvmdnn.commands import ers, report
+
+    tiny = ["--steps", "4", "--window", "4", "--iterations", "2"]
+    out = report.main(["--run", str(imported), *tiny, "--out", str(tmp_path / "report")])
+    assert out["experiment1"]["vision_mse"] <= 0.005
+    assert (tmp_path / "report" / "results.md").is_file() and (tmp_path / "report" / "fig2b_frames.png").is_file()
+    scores = ers.main(["--config", str(imported / "config.yaml"), "--ckpt_path", "best", *tiny, "--out", str(tmp_path)])
+    assert scores["ers_iterations"] == 2.0 and (tmp_path / "fig3_ers_vision.png").is_file()
 
 
 def test_fit_fine_tunes_from_the_import(imported, tmp_path):

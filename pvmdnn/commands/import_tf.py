@@ -56,6 +56,7 @@ def parse_args(args: list[str]):
     p.add_argument("--settings", required=True, help="the release's settings.ini the network was trained with")
     p.add_argument("--train_path", required=True, help="the training .npz the network was trained on")
     p.add_argument("--out", required=True, help="the run folder to write (must not exist)")
+    p.add_argument("--test_path", default=None, help="ERS test sequences for trainer.test, pvmdnn-report, ...")
     p.add_argument(
         "--base_config",
         default=str(BASE_CONFIG),
@@ -64,7 +65,9 @@ def parse_args(args: list[str]):
     return p.parse_args(args)
 
 
-def run_config(base: dict[str, Any], settings, train_path: Path, codec_width: float | None) -> dict[str, Any]:
+def run_config(
+    base: dict[str, Any], settings, train_path: Path, codec_width: float | None, test_path: Path | None = None
+) -> dict[str, Any]:
     """The run's config: ``base``'s trainer and data blocks with the release's model and the training file."""
     cfg = copy.deepcopy(base)
     model = cfg.setdefault("model", {})
@@ -80,6 +83,8 @@ def run_config(base: dict[str, Any], settings, train_path: Path, codec_width: fl
     data_init = data.setdefault("init_args", {}) or {}
     data["init_args"] = data_init
     data_init["train_path"] = str(train_path)
+    if test_path is not None:
+        data_init["test_path"] = str(test_path)
     if codec_width is not None:
         data_init["codec_width"] = codec_width
     logger = (cfg.get("trainer") or {}).get("logger")
@@ -88,11 +93,14 @@ def run_config(base: dict[str, Any], settings, train_path: Path, codec_width: fl
     return cfg
 
 
-def import_release(prefix: str, settings_path: str, train_path: str, out: str, base_config: str) -> dict[str, Any]:
+def import_release(
+    prefix: str, settings_path: str, train_path: str, out: str, base_config: str, test_path: str | None = None
+) -> dict[str, Any]:
     """Check everything, then write the run folder ``out``; returns what ``import.json`` holds."""
     from datamodules import SequenceDataModule
 
     out_dir, base_path, train = Path(out), Path(base_config), Path(train_path).resolve()
+    test = None if test_path is None else Path(test_path).resolve()
     if out_dir.exists():
         raise FileExistsError(f"--out {out_dir}: already exists (the importer never writes over a folder)")
     if not base_path.is_file():
@@ -100,8 +108,10 @@ def import_release(prefix: str, settings_path: str, train_path: str, out: str, b
     base = yaml.safe_load(base_path.read_text()) or {}
     settings = read_settings(settings_path)
     _, entries = read_index(prefix)
-    dm = SequenceDataModule(train_path=str(train))
+    dm = SequenceDataModule(train_path=str(train), test_path=None if test is None else str(test))
     dm.setup("fit")
+    if test is not None:
+        dm.setup("test")  # the test file is checked against the training file's codec before anything is written
     sizes = dm.model_sizes()
     if sizes["num_sequences"] != settings.num_sequences:
         raise ReleaseImportError(
@@ -120,7 +130,7 @@ def import_release(prefix: str, settings_path: str, train_path: str, out: str, b
     from pvmdnn.lightning_module import PVMDNNModule
 
     codec_width = float(dm.codec.width) if getattr(dm, "codec_source", None) == "fit" else None
-    config = run_config(base, settings, train, codec_width)
+    config = run_config(base, settings, train, codec_width, test)
     init = config["model"]["init_args"]
     keys = ("impl", "dynamics", "lateral_timing", "loss_reduction", "ers")
     module = PVMDNNModule.from_datamodule(  # plain dicts, as the config says: the checkpoint holds no class
@@ -179,7 +189,7 @@ def save_checkpoint(module, datamodule, path: Path) -> None:
 
 def main(args: list[str] | None = None) -> dict[str, Any]:
     a = parse_args(list(args or []))
-    report = import_release(a.prefix, a.settings, a.train_path, a.out, a.base_config)
+    report = import_release(a.prefix, a.settings, a.train_path, a.out, a.base_config, a.test_path)
     print(
         f"{a.out}: {len(report['mapped'])} tensors mapped, {len(report['ignored'])} ignored "
         f"({', '.join(report['ignored_unknown']) or 'Adam slots and the unused visual readout'}); "
