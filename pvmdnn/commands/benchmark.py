@@ -55,8 +55,6 @@ from pvmdnn.config import ProprioceptivePathwayConfig, VisualPathwayConfig
 from pvmdnn.memory import keep_freed_memory
 from pvmdnn.network import LAYERS, PVMDNN, prediction_errors
 
-ROOT = Path(__file__).resolve().parents[2]  # the package's root, for the peak-RSS child process
-
 IMPLS = ("reference", "fast")
 TINY = dict(
     image_size=(12, 16),
@@ -308,7 +306,7 @@ def peak_rss(impl: str, tiny: bool, threads: int) -> float | None:
     cmd = [sys.executable, "-m", "pvmdnn.commands.benchmark", "--rss-child", impl, "--threads", str(threads)]
     if tiny:
         cmd.append("--tiny")
-    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p))  # the child imports what we import
     try:
         out = subprocess.run(cmd, capture_output=True, text=True, check=True, env=env, timeout=600).stdout
         return json.loads(out.strip().splitlines()[-1])["peak_rss_kib"][0] / 1024.0  # MiB

@@ -32,7 +32,6 @@ from pathlib import Path
 from typing import Any
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported
-ROOT = Path(__file__).resolve().parents[2]  # the checkout: default outputs go under imitation/ there
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
@@ -371,13 +370,13 @@ def score(setup: Setup, ep: Episode, reference: Episode, labels: np.ndarray, max
 
 # ---------------------------------------------------------------------- outputs
 def default_out(config: Path) -> Path:
-    """``imitation/<logger name>/<version>/`` for ``runs/<logger name>/<version>/config.yaml``."""
+    """``imitation/<logger name>/<version>/`` in the working directory, for ``runs/<name>/<version>/config.yaml``."""
     run = config.resolve().parent
-    return ROOT / "imitation" / run.parent.name / run.name
+    return Path("imitation") / run.parent.name / run.name
 
 
 def check_out(out: Path) -> Path:
-    docs = (ROOT / "docs").resolve()
+    docs = Path("docs").resolve()
     if out.resolve() == docs or docs in out.resolve().parents:
         raise SystemExit(f"--out {out}: imitation outputs never go into docs/; choose another folder")
     out.mkdir(parents=True, exist_ok=True)
