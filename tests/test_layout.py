@@ -20,7 +20,40 @@ PLAIN_TORCH = [
     "recognition.py",
     "aids.py",
     "scoring.py",
+    "dynamics.py",
+    "evaluation.py",
+    "online_ers.py",
+    "tf_checkpoint.py",
+    "tf_import.py",
 ]
+
+#: docs/architecture.md's floors: a module imports only modules of lower floors (and its own package's parts).
+FLOORS = {
+    "pvmdnn.states": 0,
+    "pvmdnn.config": 0,
+    "pvmdnn.codec": 0,
+    "pvmdnn.atomic": 0,
+    "pvmdnn.memory": 0,
+    "pvmdnn.plotting": 0,
+    "pvmdnn.tf_checkpoint": 0,
+    "pvmdnn.dynamics": 1,
+    "pvmdnn.fast": 1,
+    "pvmdnn.tf_import": 1,
+    "pvmdnn.network": 2,
+    "pvmdnn.ers": 3,
+    "pvmdnn.ers.config": 3,
+    "pvmdnn.ers.engine": 3,
+    "pvmdnn.ers.repertoire": 3,
+    "pvmdnn.online_ers": 4,
+    "pvmdnn.recognition": 3,
+    "pvmdnn.aids": 3,
+    "pvmdnn.evaluation": 4,
+    "pvmdnn.imitation": 4,
+    "pvmdnn.scoring": 5,
+    "pvmdnn.checkpointing": 5,
+    "pvmdnn.lightning_module": 6,
+    "pvmdnn.cli": 7,
+}
 
 
 def imported_modules(path) -> set[str]:
@@ -89,3 +122,15 @@ def test_every_script_imports(script):
     """Each script's imports resolve against the package (a moved or renamed function breaks a script here)."""
     module = load_script(script)
     assert callable(getattr(module, "main", None)), f"scripts/{script}.py has no main()"
+
+
+def test_each_module_imports_only_lower_floors():
+    graph = project_graph()
+    unplaced = sorted(m for m in graph if m not in FLOORS and not m.startswith("pvmdnn.commands") and m != "pvmdnn")
+    assert not unplaced, f"add these to FLOORS and docs/architecture.md: {unplaced}"
+    for module, deps in graph.items():
+        if module not in FLOORS:
+            continue
+        for dep in deps - {"pvmdnn"}:
+            same_package = module.startswith("pvmdnn.ers") and dep.startswith("pvmdnn.ers")
+            assert dep in FLOORS and (FLOORS[dep] < FLOORS[module] or same_package), (module, dep)
