@@ -21,6 +21,8 @@ demo: $(STAMP)  ## a few minutes: a small model on 4 primitives that visibly lea
 	$(PY) scripts/fit.py --config configs/demo.yaml
 
 fit: $(STAMP)  ## train with configs/quick.yaml (CONFIG=... to change)
+	@echo "make fit: $(CONFIG): simulate the data, train, then trainer.test (ERS scores on the held-out test draws)."
+	@echo "  With configs/quick.yaml on a 2-core CPU: about 21 min for the data and the 640 epochs, 26 for trainer.test."
 	$(PY) scripts/fit.py --config $(CONFIG)
 
 test: $(STAMP)  ## the default (fast) test suite
