@@ -159,10 +159,14 @@ class FakeClock:
 DT_MS = 1000.0 / 256  # 3.90625 ms a reading
 
 
-@pytest.mark.parametrize("budget_ms,expected", [(11.0, 3), (3 * DT_MS, 3), (12.0, 4), (1.0, 1), (DT_MS, 1), (1e6, 20)])
-def test_the_budget_stops_the_optimisation_once_it_is_spent(trained, budget_ms, expected):  # noqa: F811
-    """One clock reading when the step starts and one after each update: the updates stop at the first
-    reading at which the budget is spent (at least one, at most ``iterations``)."""
+# k updates have taken (k + 1) readings after the step's start (one before the first update, one after each), and
+# the slowest took one reading: update k + 1 runs only if (k + 2) readings fit the budget.
+@pytest.mark.parametrize(
+    "budget_ms,expected", [(11.0, 1), (3 * DT_MS, 2), (12.0, 2), (4 * DT_MS, 3), (1.0, 1), (DT_MS, 1), (1e6, 20)]
+)
+def test_the_budget_is_a_deadline_no_update_that_would_overrun_it_runs(trained, budget_ms, expected):  # noqa: F811
+    """The updates stop before the one that the slowest so far says would overrun the budget (the first
+    always runs, at most ``iterations``)."""
     net, vision, motor = trained
     config = ERSConfig(window=3, iterations=20, lr=0.1)
     clock = FakeClock(DT_MS / 1000.0)
@@ -170,7 +174,8 @@ def test_the_budget_stops_the_optimisation_once_it_is_spent(trained, budget_ms, 
     out = stream(online, vision[:2], motor[:2], "vision", 6)
     assert [o.iterations for o in out] == [0] + [expected] * 5
     assert all(o.element_iterations.tolist() == [o.iterations] * 2 for o in out)
-    assert all(o.elapsed_ms >= min(budget_ms, expected * DT_MS) for o in out[1:])
+    # the optimisation keeps to the budget (but for its first update); the step adds its start and its prediction
+    assert all(o.elapsed_ms <= max(budget_ms, 2 * DT_MS) + 2 * DT_MS for o in out[1:])
     # The batch run takes the same budget (ERSConfig.budget_ms) and clock, and stops the same way.
     res = ErrorRegression(net, online.config, clock=FakeClock(DT_MS / 1000.0)).run(vision[:2], motor[:2], steps=6)
     assert res.iterations.tolist() == [[0] + [expected] * 5] * 2

@@ -161,7 +161,8 @@ class ERSExtensions(ConditionExtensions):
             builds one Adam for the whole run, i.e. ``True`` (docs/paper_differences.md).
         stop_patience: k of ``stop_improvement``, >= 1.
         budget_ms: Anytime ERS: the most wall time, in milliseconds, of one time step's window optimisation
-            (with its proposals): the updates stop once it is spent, after at least one. The clock is
+            (with its proposals), a deadline: no update runs that the slowest update of the step so far says
+            would overrun it; the first update always runs. The clock is
             :class:`~pvmdnn.ers.engine.ErrorRegression`'s ``clock``. ``None`` (default): no budget.
     """
 

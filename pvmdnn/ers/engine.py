@@ -61,8 +61,9 @@ default; the subspace, intention and proposal code lives in :mod:`pvmdnn.ers.rep
   an element's updates once its window error is low enough or no longer improves (at least one update,
   ``iterations`` the most); a stopped element is frozen (:class:`ElementAdam`) and left out of the
   window's later rollouts. ``ERSResult.iterations`` records the updates run.
-* Optional, not in the paper (``extensions.budget_ms``): anytime ERS stops a time step's updates once its
-  wall-time budget is spent (at least one update), by an injectable clock.
+* Optional, not in the paper (``extensions.budget_ms``): anytime ERS runs no update that would overrun the time
+  step's wall-time budget, predicting an update's cost by the slowest one measured in that step (the first
+  update always runs), by an injectable clock.
 * :meth:`ErrorRegression.begin` / :meth:`ErrorRegression.advance` are one time step of the loop, shared by
   :meth:`ErrorRegression.run` and the streaming :class:`pvmdnn.online_ers.OnlineERS`.
 * Losses are summed over the batch and Adam is element-wise, so batch elements are
@@ -507,8 +508,9 @@ class ErrorRegression:
         Every element gets ``config.iterations`` updates unless convergence-aware ERS stops it earlier
         (``extensions.stop_error``, ``stop_improvement``: the test runs on the window error E^(i) of the
         states before update i, for i >= 1, so at least one update runs; a stopped element is frozen and
-        left out of the later rollouts) or the time budget is spent (``extensions.budget_ms``: checked
-        after each update against ``started``, every element stops).
+        left out of the later rollouts) or the next update would overrun the time budget
+        (``extensions.budget_ms``, a deadline from ``started``: after each update, the updates stop where the time
+        spent plus the slowest update so far exceeds it; the first update always runs; every element stops).
 
         Args:
             params: Leaf tensors U_s, layer -> (B, *shape), requiring grad, owned by ``optimizer``.
@@ -554,6 +556,8 @@ class ErrorRegression:
             history = target_v.new_full((cfg.iterations, batch), math.inf)  # E^(i) per element
         if cfg.budget_ms is not None and started is None:
             started = self.clock()
+        if cfg.budget_ms is not None:
+            last, slowest = self.clock(), 0.0  # the clock before the next update; the slowest update so far (s)
         for i in range(cfg.iterations):
             optimizer.zero_grad(set_to_none=True)
             u = repertoire.start_states(params, base, coords, mixture)
@@ -606,8 +610,11 @@ class ErrorRegression:
                     f"the Adam update failed ({exc}); lower {PREFIX}.lr (now {cfg.lr})",
                 ) from exc
             count += active.long()
-            if cfg.budget_ms is not None and (self.clock() - started) * 1000.0 >= cfg.budget_ms:
-                break  # anytime ERS: the time step's budget is spent
+            if cfg.budget_ms is not None:  # anytime ERS: no update that the slowest one so far says would overrun
+                now = self.clock()
+                slowest, last = max(slowest, now - last), now
+                if (now - started + slowest) * 1000.0 > cfg.budget_ms:
+                    break
         if coords:
             with torch.no_grad():
                 u = repertoire.start_states(params, base, coords)
