@@ -12,6 +12,7 @@ import lightning as L
 import torch
 from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 from lightning.pytorch.utilities import rank_zero_info
+from lightning.pytorch.utilities.exceptions import SIGTERMException
 from torch import Tensor
 
 from pvmdnn import scoring
@@ -292,7 +293,13 @@ class PVMDNNModule(L.LightningModule):
         shown = trainer is not None and trainer.progress_bar_callback is not None and trainer.is_global_zero
         bar = scoring.progress_bar(f"ERS, test batch {batch_idx}", steps) if shown else None
         try:
-            progress = (lambda t, total, err: bar.update(1)) if bar is not None else None
+
+            def progress(t: int, total: int, err: Tensor) -> None:
+                if bar is not None:
+                    bar.update(1)
+                if trainer is not None and trainer.received_sigterm:  # Lightning's SIGTERM handler only sets it
+                    raise SIGTERMException(143)  # stop within one ERS time step, not after the batch
+
             settings = (self.ers_config, self.test_conditions, self.test_steps, self._recognition, self._subspace)
             sums = scoring.ers_sums(self.network, self.codec, batch, *settings, progress)
         finally:

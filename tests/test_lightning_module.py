@@ -194,3 +194,39 @@ def test_ers_settings_can_be_given_as_a_mapping_and_are_checked():
         make_module(ers={"window": 0})
     with pytest.raises(TypeError, match="model.ers"):
         make_module(ers=[10, 10])
+
+
+def test_trainer_test_stops_within_one_ers_time_step_of_a_sigterm(tmp_path, monkeypatch):
+    """Lightning's SIGTERM handler only sets ``trainer.received_sigterm``; the test batch's ERS checks it every
+    time step and stops there (exit status 143), instead of after the whole batch."""
+    import lightning as L
+    from lightning.pytorch.utilities.exceptions import SIGTERMException
+
+    from pvmdnn.ers import ErrorRegression
+
+    steps = []
+    advance = ErrorRegression.advance
+
+    def counted(self, c, t, *args, **kwargs):
+        steps.append(t)
+        return advance(self, c, t, *args, **kwargs)
+
+    monkeypatch.setattr(ErrorRegression, "advance", counted)
+
+    class Sigterm(L.Callback):  # what the signal handler does, at the test batch's start
+        def on_test_batch_start(self, trainer, *args) -> None:
+            trainer._signal_connector.received_sigterm = True
+
+    module = make_module(ers={"window": 2, "iterations": 1}, test_steps=8)
+    trainer = L.Trainer(
+        inference_mode=False,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        accelerator="cpu",
+        callbacks=[Sigterm()],
+    )
+    with pytest.raises(SIGTERMException) as info:
+        trainer.test(module, datamodule=tiny_test_datamodule(tmp_path), verbose=False)
+    assert info.value.code == 143
+    assert steps == [0]  # the first ERS time step finished, then it stopped (8 without the signal)
