@@ -115,3 +115,13 @@ def tiny_args(tmp: Path, data_dir: Path, *extra: str) -> list[str]:
         str(data_dir),
         *extra,
     ]
+
+
+@pytest.fixture(scope="session")
+def tiny_trained_run(tmp_path_factory, tiny_data_dir) -> Path:
+    """One run folder of configs/tiny.yaml, two epochs, shared by the tests that only read a trained run."""
+    from pvmdnn.commands import fit
+
+    tmp = tmp_path_factory.mktemp("tiny_trained_run")
+    cli = fit.main(tiny_args(tmp, tiny_data_dir, "--trainer.max_epochs", "2", "--test_after_fit", "false"))
+    return Path(cli.trainer.logger.log_dir)

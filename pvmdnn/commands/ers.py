@@ -35,6 +35,7 @@ from pvmdnn.evaluation import (
     recognition_targets,
 )
 from pvmdnn.plotting import ers_figure, representation_pca_figure, save_figure, write_gif
+from pvmdnn.pretrained import expand_pretrained
 
 #: ERSConfig keys a flag of the same name overrides.
 ERS_FLAGS = (
@@ -134,6 +135,9 @@ def parse(argv: list[str] | None) -> tuple[argparse.Namespace, list[str]]:
         required=True,
         help="required: a checkpoint file, or 'best' / 'last' of the run whose config.yaml is given",
     )
+    p.add_argument(
+        "--pretrained", help="a shipped trained network by name (e.g. quick): instead of --config / --ckpt_path"
+    )
     p.add_argument("--condition", default="ers_vision", choices=list(CONDITIONS))
     p.add_argument("--sequence", type=int, default=0, help="index of the sequence in the file (default: 0)")
     p.add_argument("--npz", default=None, help="an .npz in the core layout (default: the split's file)")
@@ -150,7 +154,7 @@ def parse(argv: list[str] | None) -> tuple[argparse.Namespace, list[str]]:
 
 def main(argv: list[str] | None = None) -> dict:
     """Run the condition; returns its scores (``vision_mse``, ``joint_rmse_deg``, ``recognition_acc``, ...)."""
-    opts, rest = parse(argv)
+    opts, rest = parse(expand_pretrained(list(argv or [])))
     configs = [a for c in opts.config for a in ("--config", c)]
     cli = PVMDNNCLI(args=[*configs, "--ckpt_path", opts.ckpt_path, *rest], command="ers", no_logger=True)
     ckpt = Path(cli.config.ckpt_path)

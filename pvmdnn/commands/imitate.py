@@ -55,6 +55,7 @@ from pvmdnn.imitation import episode_scores, latency_stats, recognised_labels, s
 from pvmdnn.lightning_module import PVMDNNModule  # noqa: E402
 from pvmdnn.network import PVMDNN, SLOW_LAYERS, context_activation  # noqa: E402
 from pvmdnn.online_ers import OnlineEntrainment, OnlineERS  # noqa: E402
+from pvmdnn.pretrained import expand_pretrained  # noqa: E402
 
 CONDITION_NAMES = ("ers", "entrain", "scripted")
 LABELS = {"ers": "ERS (vision)", "entrain": "visual entrainment", "scripted": "scripted (reference)"}
@@ -91,6 +92,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     """The options shared by ``imitate.py`` and ``imitation_budget.py``."""
     p.add_argument("--config", required=True, help="the run's config.yaml (its data section sets the scene)")
     p.add_argument("--ckpt_path", required=True, help="a checkpoint, or best / last in the run's checkpoints folder")
+    p.add_argument(
+        "--pretrained", help="a shipped trained network by name (e.g. quick): instead of --config / --ckpt_path"
+    )
     order = p.add_mutually_exclusive_group()
     order.add_argument("--order", nargs="+", metavar="PRIMITIVE", help="the primitives the demonstrator performs")
     order.add_argument("--random", type=int, metavar="N", help="N random training primitives (default 4)")
@@ -563,7 +567,7 @@ def run_all(
 
 
 def main(argv: list[str] | None = None) -> dict:
-    opts = parse(argv)
+    opts = parse(expand_pretrained(list(argv or [])))
     if opts.budget_ms is not None and not opts.budget_ms > 0:
         raise SystemExit(f"--budget_ms must be > 0, got {opts.budget_ms}")
     setup = load_setup(opts)

@@ -54,6 +54,7 @@ from pvmdnn.evaluation import (
 )
 from pvmdnn.network import SLOW_LAYERS
 from pvmdnn.plotting import ers_figure, frame_grid, joint_figure, plt, representation_pca_figure, save_figure
+from pvmdnn.pretrained import expand_pretrained
 
 
 def table(rows: dict[str, dict[str, float]], columns: list[str]) -> str:
@@ -351,8 +352,9 @@ def main(argv: list[str] | None = None) -> dict:
         action="store_true",
         help="also run each later primitive of the test sequences as a fresh sequence (costs about 3/4 more ERS)",
     )
+    p.add_argument("--pretrained", help="a shipped trained network by name (e.g. quick), instead of --run")
     add_ers_flags(p)
-    opts, overrides = p.parse_known_args(argv)
+    opts, overrides = p.parse_known_args(expand_pretrained(list(argv or []), run_flag=True))
     run_dir = Path(opts.run)
     if not (run_dir / "config.yaml").is_file():
         raise FileNotFoundError(f"--run {run_dir}: no config.yaml there (expected a run folder of scripts/fit.py)")

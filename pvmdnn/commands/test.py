@@ -1,4 +1,4 @@
-"""ERS scores of a trained model: ``pvmdnn-test --config RUN/config.yaml --ckpt_path best``.
+"""ERS scores of a trained model: ``pvmdnn-test --config RUN/config.yaml --ckpt_path best`` (or ``--pretrained quick``).
 
 Runs ``trainer.test`` (Experiment 2: ERS minimising visual / proprioceptive error and the two
 sensory-entrainment baselines on the ERS test sequences) and prints a table. The test file is
@@ -12,6 +12,7 @@ import math
 
 from pvmdnn.cli import PVMDNNCLI, run_script
 from pvmdnn.evaluation import ERS_METRICS, METRICS, cross_modal_ratios
+from pvmdnn.pretrained import expand_pretrained
 
 
 def format_table(metrics: dict[str, float], notes: dict[str, str] | None = None) -> str:
@@ -66,7 +67,7 @@ def ratio_lines(rows: dict[str, dict[str, float]]) -> list[str]:
 
 def main(args: list[str] | None = None) -> dict[str, float]:
     """Score ``--ckpt_path`` on the config's test sequences; returns ``test/<condition>/<metric>``."""
-    args = list(args or [])
+    args = expand_pretrained(list(args or []))  # --pretrained NAME: the shipped network's run folder
     explicit_logger = any(a.startswith("--trainer.logger") for a in args)
     cli = PVMDNNCLI(
         args=args,
