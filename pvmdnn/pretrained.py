@@ -205,3 +205,26 @@ def expand_pretrained(args: list[str], run_flag: bool = False) -> list[str]:
     given = any(a == "--ckpt_path" or a.startswith("--ckpt_path=") for a in out)
     ckpt = [] if given else ["--ckpt_path", str(folder / "checkpoints" / "best.ckpt")]
     return ["--config", str(folder / "config.yaml"), *ckpt, *out]
+
+
+def load_module(name_or_path: str | os.PathLike):
+    """The pretrained :class:`~pvmdnn.lightning_module.PVMDNNModule`, in eval mode, with its checked weights.
+
+    Built from the record's hyper-parameters and the safetensors state dict: no pickled code runs.
+    """
+    from pvmdnn.lightning_module import PVMDNNModule
+
+    p = find(name_or_path)
+    state = load_state_dict(p)
+    module = PVMDNNModule(**{k: v for k, v in p.record["hyper_parameters"].items() if not k.startswith("_")})
+    module.load_state_dict(state)
+    return module.eval()
+
+
+def load_datamodule(name_or_path: str | os.PathLike, **init_args: Any):
+    """The DataModule of the pretrained network's config (``init_args`` replace its keys, e.g. ``data_dir``)."""
+    import importlib
+
+    data = (yaml.safe_load(find(name_or_path).config.read_text()) or {})["data"]
+    module, _, cls = data["class_path"].rpartition(".")
+    return getattr(importlib.import_module(module), cls)(**{**(data.get("init_args") or {}), **init_args})

@@ -53,6 +53,7 @@ FLOORS = {
     "pvmdnn.checkpointing": 5,
     "pvmdnn.lightning_module": 6,
     "pvmdnn.cli": 7,
+    "pvmdnn.pretrained": 7,
 }
 
 

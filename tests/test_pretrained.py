@@ -23,6 +23,17 @@ def exported(tiny_trained_run, tmp_path_factory) -> Path:
     return p.weights
 
 
+def test_the_module_loads_from_the_weights_alone(exported, tiny_trained_run):
+    from pvmdnn.checkpointing import load_weights
+
+    module = pretrained.load_module(exported)
+    reference = pretrained.load_module(exported)
+    load_weights(reference, tiny_trained_run / "checkpoints" / "last.ckpt")
+    for k, v in reference.state_dict().items():
+        assert torch.equal(module.state_dict()[k], v), k
+    assert not module.training
+
+
 def test_export_writes_weights_config_and_record(exported, tiny_trained_run):
     record = json.loads(exported.with_suffix(".json").read_text())
     assert record["sha256"] == pretrained.file_sha256(exported) and record["bytes"] == exported.stat().st_size
@@ -91,12 +102,10 @@ def test_an_unknown_name_lists_the_shipped_ones(capsys):
 
 
 @pytest.mark.parametrize("name", pretrained.available())
-def test_each_shipped_network_matches_its_hash_and_loads_into_its_config(name):
-    from pvmdnn.lightning_module import PVMDNNModule
-
+def test_each_shipped_network_matches_its_hash_and_loads_into_its_config(name, tmp_path):
     p = pretrained.find(name)
-    state = pretrained.load_state_dict(p)  # raises if the file does not match its record
-    module = PVMDNNModule(**{k: v for k, v in p.record["hyper_parameters"].items() if k != "_instantiator"})
-    module.load_state_dict({k: v for k, v in state.items()})
+    module = pretrained.load_module(name)  # raises if the file does not match its record
     assert p.record["bytes"] < 8 * 2**20 and p.record["scores"]
     assert torch.isfinite(module.network.initial_states["PS"]).all()
+    dm = pretrained.load_datamodule(name, data_dir=str(tmp_path))  # simulates its data
+    assert dm.model_sizes()["num_sequences"] == module.network.num_sequences
