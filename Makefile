@@ -8,7 +8,7 @@ export MUJOCO_GL ?= egl
 # gain little from more, and on a shared 2-core machine 2 threads can run far slower than 1.
 export OMP_NUM_THREADS ?= 1
 
-.PHONY: demo fit test test-all lint format simulate benchmark gpu-check tensorboard clean
+.PHONY: demo fit imitate test test-all lint format simulate benchmark gpu-check tensorboard clean
 
 $(STAMP): setup.cfg pyproject.toml constraints.txt
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -20,9 +20,13 @@ $(STAMP): setup.cfg pyproject.toml constraints.txt
 demo: $(STAMP)  ## a few minutes: a small model on 4 primitives that visibly learns, then its ERS scores
 	$(PY) scripts/fit.py --config configs/demo.yaml
 
+imitate: $(STAMP)  ## about a minute: the shipped make-fit network imitates a demonstrator live in MuJoCo -> imitation/quick/
+	$(PY) -m pvmdnn.commands.imitate --pretrained quick --random 1 --seed 7 --out imitation/quick
+
 fit: $(STAMP)  ## train with configs/quick.yaml (CONFIG=... to change)
 	@echo "make fit: $(CONFIG): simulate the data, train, then trainer.test (ERS scores on the held-out test draws)."
 	@echo "  With configs/quick.yaml on a 2-core CPU: about 21 min for the data and the 640 epochs, 26 for trainer.test."
+	@echo "  The same network, trained: --pretrained quick (pvmdnn-test, pvmdnn-ers, pvmdnn-report, pvmdnn-imitate)."
 	$(PY) scripts/fit.py --config $(CONFIG)
 
 test: $(STAMP)  ## the default (fast) test suite
