@@ -158,3 +158,7 @@ def test_pvmdnn_traceback_shows_the_whole_story(monkeypatch, capsys):
     err = capsys.readouterr().err
     assert exit_info.value.code == 2 and "Traceback (most recent call last)" in err
     assert err.strip().splitlines()[-1].startswith("error: length (-3)")
+
+
+def test_the_front_doors_stay_short():
+    assert len((ROOT / "README.md").read_text()) <= 12_000  # a product page, not a manual
