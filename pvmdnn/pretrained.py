@@ -158,6 +158,7 @@ def export(
     with tempfile.TemporaryDirectory(dir=out) as tmp:
         save_file(state, str(Path(tmp) / weights.name))
         os.replace(Path(tmp) / weights.name, weights)
+    weights.chmod(0o644)
     config = yaml.safe_load((Path(run_dir) / "config.yaml").read_text())
     config.pop("ckpt_path", None)
     (out / f"{name}.yaml").write_text(yaml.safe_dump(config, sort_keys=False))
