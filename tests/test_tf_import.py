@@ -280,3 +280,14 @@ def test_online_ers_step_by_step_is_the_batch_run_on_their_network(loaded, modal
         for k, x in run.activations.items():
             torch.testing.assert_close(o.activations[k], x[:, t], rtol=0, atol=1e-10)
     assert bool((run.iterations[:, 1:] == 3).all())  # every step after frame 0 ran its updates
+
+
+def test_evaluate_takes_the_run_folder_and_an_unlabelled_test_file(imported, tmp_path):
+    from pvmdnn.commands import evaluate
+
+    out = tmp_path / "eval.json"
+    args = ["--run", str(imported), "--rows", "paper ERS", "--out", str(out), "--no-progress"]
+    evaluate.main([*args, "--model.init_args.test_steps", "3"])
+    table = out.with_suffix(".md").read_text()
+    row = next(line for line in table.splitlines() if line.startswith("| paper ERS |"))
+    assert "n/a" in row  # er_4 has no labels: no recognition, and no crash

@@ -386,10 +386,11 @@ def evaluate(
 COLUMNS = (
     ("vision → joints", lambda r: r["ratios"]["vision_to_joints"], "{:.3f}"),
     ("joints → frames", lambda r: r["ratios"]["joints_to_frames"], "{:.3f}"),
-    ("recognition (vision)", lambda r: r["scores"]["ers_vision"]["recognition_acc"], "{:.2f}"),
-    ("recognition (joints)", lambda r: r["scores"]["ers_motor"]["recognition_acc"], "{:.2f}"),
-    ("gesture (vision)", lambda r: r["scores"]["ers_vision"]["gesture_type_acc"], "{:.2f}"),
-    ("gesture (joints)", lambda r: r["scores"]["ers_motor"]["gesture_type_acc"], "{:.2f}"),
+    # an unlabelled test file (a recording) has no recognition scores: "n/a"
+    ("recognition (vision)", lambda r: r["scores"]["ers_vision"].get("recognition_acc", math.nan), "{:.2f}"),
+    ("recognition (joints)", lambda r: r["scores"]["ers_motor"].get("recognition_acc", math.nan), "{:.2f}"),
+    ("gesture (vision)", lambda r: r["scores"]["ers_vision"].get("gesture_type_acc", math.nan), "{:.2f}"),
+    ("gesture (joints)", lambda r: r["scores"]["ers_motor"].get("gesture_type_acc", math.nan), "{:.2f}"),
     ("updates per step (vision)", lambda r: r["scores"]["ers_vision"].get("ers_iterations", math.nan), "{:.1f}"),
     ("updates per step (joints)", lambda r: r["scores"]["ers_motor"].get("ers_iterations", math.nan), "{:.1f}"),
     ("test time (s)", lambda r: r["seconds"], "{:.0f}"),
