@@ -90,8 +90,8 @@ def test_the_test_table_ends_with_the_cross_modal_ratios_and_what_they_mean():
         "test/primitive_mean/joint_rmse_deg": 27.0,
     }
     lines = format_table(metrics).splitlines()
-    assert lines[-3].startswith("joints recalled from vision: ratio 0.75 (") and lines[-3].endswith("here better)")
-    assert lines[-2].startswith("frames recalled from the joints: ratio 1.50 (") and "no better" in lines[-2]
+    assert lines[-3].startswith("joints recalled from vision: ratio 0.75, ") and lines[-3].endswith("here better)")
+    assert lines[-2].startswith("frames recalled from the joints: ratio 1.50, ") and "no better" in lines[-2]
     assert lines[-1].startswith("primitive_mean, replay: yardsticks")
     assert any(line.startswith("primitive_mean") and "27.0000" in line for line in lines[:-3])
     only_vision = {k: v for k, v in metrics.items() if "motor" not in k and "primitive" not in k}

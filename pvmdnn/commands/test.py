@@ -57,8 +57,8 @@ def ratio_lines(rows: dict[str, dict[str, float]]) -> list[str]:
         if not math.isnan(r[key]):
             verdict = "better" if r[key] < 1 else "no better"
             out.append(
-                f"{what}: ratio {r[key]:.2f} ({ers}'s {metric} over {entrain}'s; below 1 the unobserved modality is "
-                f"recalled better than by entrainment: here {verdict})"
+                f"{what}: ratio {r[key]:.2f}, the {metric} of {ers} over {entrain}'s (below 1, ERS recalls the "
+                f"modality it does not observe better than entrainment: here {verdict})"
             )
     if out and "primitive_mean" in rows:
         out.append("primitive_mean, replay: yardsticks told the true primitive of every step (its mean; its recording)")
