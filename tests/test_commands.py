@@ -96,3 +96,16 @@ def test_the_test_table_ends_with_the_cross_modal_ratios_and_what_they_mean():
     assert any(line.startswith("primitive_mean") and "27.0000" in line for line in lines[:-3])
     only_vision = {k: v for k, v in metrics.items() if "motor" not in k and "primitive" not in k}
     assert "frames recalled" not in format_table(only_vision)
+
+
+def test_every_command_runs_as_a_module(tmp_path):
+    import subprocess
+
+    modules = sorted(p.stem for p in (ROOT / "pvmdnn" / "commands").glob("*.py") if p.stem != "__init__")
+    assert set(COMMANDS) <= set(modules)
+    for name in modules:
+        assert 'if __name__ == "__main__":\n    run()' in (ROOT / "pvmdnn" / "commands" / f"{name}.py").read_text(), (
+            name
+        )
+    done = subprocess.run([sys.executable, "-m", "pvmdnn.commands.imitate", "--help"], capture_output=True, text=True)
+    assert done.returncode == 0 and done.stdout.startswith("usage: pvmdnn-imitate")  # what `make imitate` runs

@@ -217,3 +217,7 @@ def main(argv: list[str] | None = None) -> dict:
 def run() -> None:
     """Console entry point ``pvmdnn-ers``."""
     run_script(main)
+
+
+if __name__ == "__main__":
+    run()

@@ -514,3 +514,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
 def run() -> None:
     """Console entry point ``pvmdnn-evaluate``."""
     run_script(main)
+
+
+if __name__ == "__main__":
+    run()

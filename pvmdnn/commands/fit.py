@@ -30,3 +30,7 @@ def main(args: list[str] | None = None) -> PVMDNNCLI:
 def run() -> None:
     """Console entry point ``pvmdnn-fit``."""
     run_script(main)
+
+
+if __name__ == "__main__":
+    run()

@@ -643,3 +643,7 @@ def _plain(x: Any) -> Any:
 def run() -> None:
     """Console entry point ``pvmdnn-imitate``."""
     run_script(main)
+
+
+if __name__ == "__main__":
+    run()

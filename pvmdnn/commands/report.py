@@ -510,3 +510,7 @@ def main(argv: list[str] | None = None) -> dict:
 def run() -> None:
     """Console entry point ``pvmdnn-report``."""
     run_script(main)
+
+
+if __name__ == "__main__":
+    run()

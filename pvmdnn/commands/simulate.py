@@ -224,3 +224,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 def run() -> None:
     """Console entry point ``pvmdnn-simulate``."""
     run_script(main)
+
+
+if __name__ == "__main__":
+    run()

@@ -87,3 +87,7 @@ def main(args: list[str] | None = None) -> dict[str, float]:
 def run() -> None:
     """Console entry point ``pvmdnn-test``."""
     run_script(main)
+
+
+if __name__ == "__main__":
+    run()
