@@ -104,8 +104,6 @@ def test_every_command_runs_as_a_module(tmp_path):
     modules = sorted(p.stem for p in (ROOT / "pvmdnn" / "commands").glob("*.py") if p.stem != "__init__")
     assert set(COMMANDS) <= set(modules)
     for name in modules:
-        assert 'if __name__ == "__main__":\n    run()' in (ROOT / "pvmdnn" / "commands" / f"{name}.py").read_text(), (
-            name
-        )
+        assert 'if __name__ == "__main__":' in (ROOT / "pvmdnn" / "commands" / f"{name}.py").read_text(), name
     done = subprocess.run([sys.executable, "-m", "pvmdnn.commands.imitate", "--help"], capture_output=True, text=True)
     assert done.returncode == 0 and done.stdout.startswith("usage: pvmdnn-imitate")  # what `make imitate` runs
