@@ -20,6 +20,7 @@ from pvmdnn.aids import LrScales, TrainingAids, drop_removed_aids
 from pvmdnn.checkpointing import size_differences
 from pvmdnn.codec import SoftmaxCodec
 from pvmdnn.config import ProprioceptivePathwayConfig, VisualPathwayConfig
+from pvmdnn.dynamics import dynamics_named
 from pvmdnn.ers import ERSConfig, StateSubspace
 from pvmdnn.evaluation import RecognitionTarget, outside_inference_mode
 from pvmdnn.network import LOSS_REDUCTIONS, PVMDNN, Rollout, prediction_errors, reduce_errors
@@ -130,8 +131,7 @@ class PVMDNNModule(L.LightningModule):
             visual = VisualPathwayConfig(**visual)
         if isinstance(proprio, dict):
             proprio = ProprioceptivePathwayConfig(**proprio)
-        if dynamics not in PVMDNN.DYNAMICS:
-            raise ValueError(f"model.dynamics must be one of {list(PVMDNN.DYNAMICS)}, got {dynamics!r}")
+        dynamics_named(dynamics, key="model.dynamics")  # the one check of the name (pvmdnn.dynamics)
         if dynamics != "paper" and impl == "fast":
             raise ValueError(f"model.dynamics {dynamics!r} runs on model.impl 'reference' only, got impl 'fast'")
         sizes = (image_size, num_joints, softmax_units, num_sequences)

@@ -367,8 +367,8 @@ class PVMDNN(nn.Module):
         y_ps = passed["PS"]  # (B, N_S) at t-1
         lat_v = F.conv_transpose2d(y_ps.view(-1, y_ps.shape[1], 1, 1), self.k_p2v)  # (B, C_S, H_S, W_S)
         u_v, v_v, vision_out = self.visual.step(state.u, state.v, vision_in, lat_v, passed, dyn.vision_activation)
-        now = dyn.passed(State(u_v, v_v))["VS"]
-        v_s = passed["VS"] if self.lateral_timing == "previous" else now  # V_S at t-1 or at t
+        previous = self.lateral_timing == "previous"
+        v_s = passed["VS"] if previous else dyn.passed(State(u_v, v_v))["VS"]  # V_S at t-1 or at t
         lat_p = F.conv2d(v_s, self.k_v2p).flatten(1)  # (B, N_S)
         u_p, y_p, motor_log = self.proprio.step(state.u, state.v, motor_in, lat_p, passed)
         return State({**u_v, **u_p}, {**v_v, **y_p}), vision_out, motor_log

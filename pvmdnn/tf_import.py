@@ -231,15 +231,23 @@ def is_ignored(name: str) -> bool:
     return "/Adam" in name or name.startswith("beta1_power") or name.startswith("beta2_power") or name in UNUSED_TENSORS
 
 
-def check_release_tensors(shapes: dict[str, tuple[int, ...]], settings: ReleaseSettings, **sizes: int) -> None:
-    """Every tensor the model reads is present with the shape settings.ini and the training file imply."""
-    for name, (expected, decided_by) in release_tensor_shapes(settings, **sizes).items():
+def check_release_tensors(
+    shapes: dict[str, tuple[int, ...]], settings: ReleaseSettings, **sizes: int
+) -> dict[str, tuple[int, ...]]:
+    """Every tensor the model reads is present with the shape settings.ini and the training file imply.
+
+    Returns:
+        The tensors the model reads: name -> shape (TF layout).
+    """
+    wanted = release_tensor_shapes(settings, **sizes)
+    for name, (expected, decided_by) in wanted.items():
         if name not in shapes:
             raise ReleaseImportError(f"checkpoint has no tensor {name!r} (expected shape {expected})")
         if tuple(shapes[name]) != expected:
             raise ReleaseImportError(
                 f"tensor {name!r} has shape {tuple(shapes[name])}, but {decided_by} give {expected}"
             )
+    return {name: shape for name, (shape, _) in wanted.items()}
 
 
 def _hwio_to_oihw(x: np.ndarray) -> np.ndarray:

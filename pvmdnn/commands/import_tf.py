@@ -43,7 +43,6 @@ from pvmdnn.tf_import import (
     is_ignored,
     map_release_tensors,
     read_settings,
-    release_tensor_shapes,
 )
 
 BASE_CONFIG = Path("configs") / "recorded.yaml"
@@ -120,9 +119,10 @@ def import_release(
         )
     check_image_size(settings, tuple(sizes["image_size"]), train)
     shapes = {name: e.shape for name, e in entries.items()}
-    check_release_tensors(shapes, settings, num_joints=sizes["num_joints"], softmax_units=sizes["softmax_units"])
+    used = set(
+        check_release_tensors(shapes, settings, num_joints=sizes["num_joints"], softmax_units=sizes["softmax_units"])
+    )
     tensors = read_bundle(prefix)  # every tensor's CRC32C, the ignored ones too: a corrupt file is refused whole
-    used = set(release_tensor_shapes(settings, sizes["num_joints"], sizes["softmax_units"]))
     state = map_release_tensors({k: tensors[k] for k in used}, settings)
     ignored = sorted(set(tensors) - used)
     unknown = [n for n in ignored if not is_ignored(n)]

@@ -554,9 +554,9 @@ class ErrorRegression:
             floor = w.new_tensor([cfg.stop_error_for(m) for m in names]) * n  # E < floor: E / n < stop_error
             rel = w.new_tensor([cfg.stop_improvement_for(m) for m in names])  # (B,)
             history = target_v.new_full((cfg.iterations, batch), math.inf)  # E^(i) per element
-        if cfg.budget_ms is not None and started is None:
-            started = self.clock()
         if cfg.budget_ms is not None:
+            if started is None:
+                started = self.clock()
             last, slowest = self.clock(), 0.0  # the clock before the next update; the slowest update so far (s)
         for i in range(cfg.iterations):
             optimizer.zero_grad(set_to_none=True)
