@@ -162,3 +162,4 @@ def test_pvmdnn_traceback_shows_the_whole_story(monkeypatch, capsys):
 
 def test_the_front_doors_stay_short():
     assert len((ROOT / "README.md").read_text()) <= 12_000  # a product page, not a manual
+    assert len((ROOT / "docs" / "results.md").read_text()) <= 30_000  # the current numbers; older rows in git
